@@ -1,3 +1,7 @@
+import contextlib
+import gc
+import warnings
+
 import imageio.v2 as imageio
 import numpy as np
 import pytest
@@ -12,8 +16,16 @@ def image(height: int, width: int, colour: tuple[int, int, int]) -> np.ndarray:
 
 
 def read_video(path) -> list[np.ndarray]:
-    with imageio.get_reader(path, format="FFMPEG") as reader:
-        return [np.asarray(frame) for frame in reader]
+    # imageio's ffmpeg reader leaves its pipes to the garbage collector (the writer under test
+    # closes its own). Collect them here with their ResourceWarning silenced, so that under
+    # -W error they are not reported against whichever test happens to run the collector.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ResourceWarning)
+        with imageio.get_reader(path, format="FFMPEG") as reader:
+            frames = [np.asarray(frame) for frame in reader]
+        del reader
+        gc.collect()
+    return frames
 
 
 def test_frame_layout():
@@ -111,3 +123,17 @@ def test_closing_without_frames_is_an_error(tmp_path):
     with pytest.raises(ValueError, match="no frames"):
         VideoWriter(tmp_path / "empty.mp4").close()
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("crash", [False, True])
+def test_writer_closes_its_ffmpeg_pipes(tmp_path, crash):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ResourceWarning)
+        with pytest.raises(RuntimeError) if crash else contextlib.nullcontext():
+            with VideoWriter(tmp_path / "v.mp4") as writer:
+                writer.write(image(16, 16, (0, 0, 0)))
+                if crash:
+                    raise RuntimeError("rollout crashed")
+        del writer
+        gc.collect()
+    assert [str(w.message) for w in caught if issubclass(w.category, ResourceWarning)] == []
