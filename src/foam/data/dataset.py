@@ -1,0 +1,389 @@
+"""Torch training data: one sample per step of every episode, with its action chunk and goal.
+
+A sample (after default collate each value gains a leading batch dimension)::
+
+    images                 (n_cam, 3, h, w) float32 in [0, 1]   frames at step t
+    qpos                   (14,) float32, raw (the policy normalizes with the saved stats)
+    goal_image             (3, h, w) float32 in [0, 1]           the episode's last head frame
+    instruction_embedding  (384,) float32
+    action                 (k, 14) float32, raw: steps t..t+k-1, past the episode end the last
+                           action repeated
+    action_pad             (k,) bool, True where padded
+    goal_index             () int64 = n_valid - 1, the chunk position of the episode's last step
+                           when the chunk reaches it (the query the foresight head reads)
+    task_id                () int64, index into ``task_names``
+
+Decoding and resizing 480x640 frames is far slower than training on them, so frames are resized
+once per (episodes, cameras, size) into a uint8 ``.npy`` cache next to the data and served from
+memory (or a memory map when the cache is larger than half the free RAM). Evaluation must resize
+live frames with the same :func:`resize_frames` so the policy sees the same pixels.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import zlib
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import Dataset, Sampler
+
+from foam.data.episode import (
+    GOAL_CAMERA,
+    STATE_DIM,
+    EpisodeInfo,
+    files_fingerprint,
+    iter_frames,
+    read_episode,
+    read_info,
+)
+
+CACHE_DIRNAME = ".foam_cache"
+# Bump when resize_frames changes: the version is part of every cache key.
+RESIZE_VERSION = 1
+_RESIZE_BATCH = 32
+
+
+class InstructionEmbeddings(Protocol):
+    """Anything that maps an instruction to its (384,) embedding, e.g. an InstructionTable."""
+
+    def __getitem__(self, instruction: str) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class DatasetInfo:
+    """What a set of episode files holds, as the policy and evaluator need to know it."""
+
+    cameras: tuple[str, ...]
+    image_size: tuple[int, int]  # as recorded (H, W)
+    state_dim: int
+    action_dim: int
+    fps: int
+    max_length: int
+    tasks: tuple[str, ...]
+    episodes: int
+    steps: int
+
+
+def describe_episodes(files: Sequence[str | Path]) -> DatasetInfo:
+    """Shapes and tasks of ``files``; raises naming the first file that disagrees with the first."""
+    infos = [read_info(path) for path in files]
+    if not infos:
+        raise ValueError("no episode files given")
+    _check_consistent(infos)
+    first = infos[0]
+    return DatasetInfo(
+        cameras=first.cameras,
+        image_size=first.image_size,
+        state_dim=STATE_DIM,
+        action_dim=STATE_DIM,
+        fps=first.fps,
+        max_length=max(info.length for info in infos),
+        tasks=tuple(sorted({info.task for info in infos})),
+        episodes=len(infos),
+        steps=sum(info.length for info in infos),
+    )
+
+
+def _check_consistent(infos: Sequence[EpisodeInfo]) -> None:
+    first = infos[0]
+    for info in infos[1:]:
+        for name in ("cameras", "image_size", "fps"):
+            if getattr(info, name) != getattr(first, name):
+                raise ValueError(
+                    f"{info.path.name} has {name}={getattr(info, name)} but {first.path.name} has "
+                    f"{getattr(first, name)}; train on episodes recorded with the same settings"
+                )
+
+
+def split_episodes(
+    files: Sequence[str | Path], val_fraction: float = 0.1, seed: int = 0
+) -> tuple[list[Path], list[Path]]:
+    """Per-task stratified (train, val) split, deterministic in ``seed``.
+
+    Every task with at least two episodes gets at least one of each; a task with one episode
+    goes to train. Each task's shuffle is seeded by (seed, task name), so adding episodes of
+    one task never moves another task's episodes between the splits.
+    """
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction is {val_fraction}, expected a value in [0, 1)")
+    by_task: dict[str, list[Path]] = {}
+    for path in sorted(Path(p) for p in files):
+        by_task.setdefault(read_info(path).task, []).append(path)
+    train: list[Path] = []
+    val: list[Path] = []
+    for task, paths in sorted(by_task.items()):
+        order = np.random.default_rng([seed, zlib.crc32(task.encode())]).permutation(len(paths))
+        n_val = 0
+        if val_fraction > 0 and len(paths) >= 2:
+            n_val = min(max(round(val_fraction * len(paths)), 1), len(paths) - 1)
+        val += [paths[i] for i in sorted(order[:n_val])]
+        train += [paths[i] for i in sorted(order[n_val:])]
+    return sorted(train), sorted(val)
+
+
+def resize_frames(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(N, H, W, 3) uint8 -> (N, h, w, 3) uint8 with antialiased bilinear filtering.
+
+    Antialiasing averages over the source footprint when shrinking (480x640 -> 96x128 is 5x), so
+    thin objects do not flicker in and out as they would with plain subsampling.
+    """
+    frames = np.asarray(frames)
+    if frames.shape[1:3] == tuple(size):
+        return frames.copy()
+    pixels = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float()
+    resized = F.interpolate(pixels, size=tuple(size), mode="bilinear", antialias=True, align_corners=False)
+    return resized.round_().clamp_(0, 255).to(torch.uint8).permute(0, 2, 3, 1).contiguous().numpy()
+
+
+@dataclass(frozen=True)
+class FrameCache:
+    """Resized frames of a set of episodes: ``frames`` (steps, n_cam, h, w, 3), ``goals`` (episodes, h, w, 3)."""
+
+    frames: np.ndarray
+    goals: np.ndarray
+    frames_path: Path
+    goals_path: Path
+
+
+def default_cache_dir(files: Sequence[str | Path]) -> Path:
+    """``<folder of the first episode>/.foam_cache``."""
+    return Path(files[0]).parent / CACHE_DIRNAME
+
+
+def load_or_build_frame_cache(
+    files: Sequence[str | Path],
+    cameras: Sequence[str],
+    image_size: tuple[int, int],
+    cache_dir: str | Path,
+    in_memory: bool | None = None,
+) -> FrameCache:
+    """The resized frames of ``files``, built on first use; ``in_memory=None`` decides by free RAM."""
+    cache_dir = Path(cache_dir)
+    key = _cache_key(files, cameras, image_size)
+    height, width = image_size
+    frames_path = cache_dir / f"frames-{height}x{width}-{key}.npy"
+    goals_path = cache_dir / f"goals-{height}x{width}-{key}.npy"
+    if not (frames_path.exists() and goals_path.exists()):
+        _build_frame_cache(files, cameras, image_size, frames_path, goals_path)
+    frames = np.load(frames_path, mmap_mode="r")
+    goals = np.load(goals_path, mmap_mode="r")
+    if in_memory is None:
+        in_memory = frames.nbytes + goals.nbytes <= _available_memory() // 2
+    if in_memory:
+        frames, goals = np.array(frames), np.array(goals)
+    return FrameCache(frames=frames, goals=goals, frames_path=frames_path, goals_path=goals_path)
+
+
+def _cache_key(files: Sequence[str | Path], cameras: Sequence[str], image_size: tuple[int, int]) -> str:
+    spec = json.dumps([files_fingerprint(files), list(cameras), list(image_size), RESIZE_VERSION])
+    return f"{zlib.crc32(spec.encode()):08x}"
+
+
+def _build_frame_cache(
+    files: Sequence[str | Path],
+    cameras: Sequence[str],
+    image_size: tuple[int, int],
+    frames_path: Path,
+    goals_path: Path,
+) -> None:
+    from tqdm import tqdm
+
+    infos = [read_info(path) for path in files]
+    steps = sum(info.length for info in infos)
+    frames_path.parent.mkdir(parents=True, exist_ok=True)
+    # Temp names + rename: an interrupted build never leaves a cache that looks complete, and
+    # concurrent builders (one per training process) each finish with a whole file.
+    frames_temp = frames_path.with_name(f".{frames_path.name}.{os.getpid()}.tmp")
+    goals_temp = goals_path.with_name(f".{goals_path.name}.{os.getpid()}.tmp")
+    try:
+        frames = np.lib.format.open_memmap(
+            frames_temp, mode="w+", dtype=np.uint8, shape=(steps, len(cameras), *image_size, 3)
+        )
+        goals = np.empty((len(infos), *image_size, 3), np.uint8)
+        start = 0
+        for episode_index, info in enumerate(tqdm(infos, desc=f"resizing frames to {image_size}", disable=None)):
+            for camera_index, camera in enumerate(cameras):
+                position = start
+                for batch in iter_frames(info.path, camera, _RESIZE_BATCH):
+                    frames[position : position + len(batch), camera_index] = resize_frames(batch, image_size)
+                    position += len(batch)
+            goal = read_episode(info.path, load_images=False).goal_image
+            goals[episode_index] = resize_frames(goal[None], image_size)[0]
+            start += info.length
+        frames.flush()
+        del frames
+        with open(goals_temp, "wb") as file:
+            np.save(file, goals)
+        os.replace(goals_temp, goals_path)
+        os.replace(frames_temp, frames_path)
+    finally:
+        frames_temp.unlink(missing_ok=True)
+        goals_temp.unlink(missing_ok=True)
+
+
+def _available_memory() -> int:
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return 0
+
+
+class EpisodeDataset(Dataset):
+    """Every step of every episode in ``files`` as one training sample (see the module docstring).
+
+    ``task_names`` fixes the task ids; pass the same list to every dataset and to evaluation
+    (default: the sorted task names found in ``files``). ``cache_dir`` defaults to
+    :func:`default_cache_dir`.
+    """
+
+    def __init__(
+        self,
+        files: Sequence[str | Path],
+        *,
+        chunk_size: int,
+        image_size: tuple[int, int],
+        instruction_embeddings: InstructionEmbeddings,
+        cameras: Sequence[str] = (GOAL_CAMERA,),
+        task_names: Sequence[str] | None = None,
+        cache_dir: str | Path | None = None,
+        in_memory: bool | None = None,
+    ) -> None:
+        if chunk_size < 1:
+            raise ValueError(f"chunk_size is {chunk_size}, expected >= 1")
+        if not files:
+            raise ValueError("EpisodeDataset needs at least one episode file")
+        self.files = [Path(path) for path in files]
+        self.chunk_size = chunk_size
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        self.cameras = tuple(cameras)
+        self.episodes = [read_info(path) for path in self.files]
+        _check_consistent(self.episodes)
+        absent = [camera for camera in self.cameras if camera not in self.episodes[0].cameras]
+        if absent:
+            raise ValueError(f"cameras {absent} are not recorded; the episodes have {list(self.episodes[0].cameras)}")
+        self.task_names = tuple(task_names) if task_names is not None else tuple(sorted({e.task for e in self.episodes}))
+        unknown = sorted({e.task for e in self.episodes} - set(self.task_names))
+        if unknown:
+            raise ValueError(f"tasks {unknown} are missing from task_names")
+
+        lengths = np.array([episode.length for episode in self.episodes], dtype=np.int64)
+        self._starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        self._lengths = lengths
+        self._episode_of_sample = np.repeat(np.arange(len(lengths)), lengths)
+        arrays = [read_episode(path, load_images=False) for path in self.files]
+        self._qpos = np.concatenate([episode.qpos for episode in arrays])
+        self._actions = np.concatenate([episode.action for episode in arrays])
+        self._task_ids = np.array([self.task_names.index(e.task) for e in self.episodes], dtype=np.int64)
+        self._embeddings = np.stack(
+            [np.asarray(instruction_embeddings[e.instruction], dtype=np.float32) for e in self.episodes]
+        )
+        self._cache = load_or_build_frame_cache(
+            self.files, self.cameras, self.image_size, cache_dir or default_cache_dir(self.files), in_memory
+        )
+
+    def __len__(self) -> int:
+        return len(self._episode_of_sample)
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        index = int(index)
+        episode = int(self._episode_of_sample[index])
+        start, length = int(self._starts[episode]), int(self._lengths[episode])
+        step = index - start
+        n_valid = min(self.chunk_size, length - step)
+        action = np.empty((self.chunk_size, STATE_DIM), np.float32)
+        action[:n_valid] = self._actions[index : index + n_valid]
+        action[n_valid:] = self._actions[start + length - 1]
+        return {
+            "images": _to_float_image(self._cache.frames[index]),
+            "qpos": torch.from_numpy(self._qpos[index].copy()),
+            "goal_image": _to_float_image(self._cache.goals[episode]),
+            "instruction_embedding": torch.from_numpy(self._embeddings[episode].copy()),
+            "action": torch.from_numpy(action),
+            "action_pad": torch.arange(self.chunk_size) >= n_valid,
+            "goal_index": torch.tensor(n_valid - 1, dtype=torch.int64),
+            "task_id": torch.tensor(self._task_ids[episode], dtype=torch.int64),
+        }
+
+    def __getstate__(self) -> dict[str, Any]:
+        # Workers started with spawn/forkserver reopen the cache as a memory map (shared page
+        # cache) instead of receiving a pickled copy of every frame.
+        state = self.__dict__.copy()
+        state["_cache"] = None
+        state["_cache_paths"] = (self._cache.frames_path, self._cache.goals_path)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        frames_path, goals_path = state.pop("_cache_paths")
+        self.__dict__.update(state)
+        self._cache = FrameCache(
+            frames=np.load(frames_path, mmap_mode="r"),
+            goals=np.load(goals_path, mmap_mode="r"),
+            frames_path=frames_path,
+            goals_path=goals_path,
+        )
+
+
+def _to_float_image(pixels: np.ndarray) -> torch.Tensor:
+    """(..., h, w, 3) uint8 -> (..., 3, h, w) float32 in [0, 1]."""
+    # A copy, because the cache may be a read-only memory map that torch must not alias.
+    tensor = torch.from_numpy(np.array(pixels, copy=True))
+    return tensor.movedim(-1, -3).float().div_(255.0)
+
+
+class ResumableSampler(Sampler[int]):
+    """An endless stream of dataset indices: epoch e is a permutation drawn from (seed, e).
+
+    The stream never ends, so batches run across epoch boundaries and the data position after
+    ``n`` optimizer steps is exactly ``n * batch_size`` samples: iterate the DataLoader once
+    (``it = iter(loader)``; ``next(it)`` per step) and save ``state_dict(samples_consumed)``.
+    Pass what the training loop consumed, not what the DataLoader fetched: its workers read
+    ahead, and counting prefetched samples would skip them on resume.
+    """
+
+    def __init__(self, num_samples: int, seed: int = 0, shuffle: bool = True) -> None:
+        if num_samples < 1:
+            raise ValueError(f"num_samples is {num_samples}, expected >= 1")
+        self.num_samples = num_samples
+        self.seed = seed
+        self.shuffle = shuffle
+        self.epoch = 0
+        self.position = 0
+
+    def _order(self, epoch: int) -> np.ndarray:
+        if not self.shuffle:
+            return np.arange(self.num_samples)
+        return np.random.default_rng([self.seed, epoch]).permutation(self.num_samples)
+
+    def __iter__(self) -> Iterator[int]:
+        epoch, position = self.epoch, self.position
+        while True:
+            order = self._order(epoch)
+            for index in order[position:]:
+                yield int(index)
+            epoch, position = epoch + 1, 0
+
+    def state_dict(self, samples_consumed: int = 0) -> dict[str, int]:
+        """Where the stream stands after ``samples_consumed`` samples from the current start."""
+        absolute = self.epoch * self.num_samples + self.position + samples_consumed
+        return {
+            "seed": self.seed,
+            "num_samples": self.num_samples,
+            "epoch": absolute // self.num_samples,
+            "position": absolute % self.num_samples,
+        }
+
+    def load_state_dict(self, state: dict[str, int]) -> None:
+        if state["num_samples"] != self.num_samples or state["seed"] != self.seed:
+            raise ValueError(
+                f"sampler state is for {state['num_samples']} samples with seed {state['seed']}, but this "
+                f"sampler has {self.num_samples} with seed {self.seed}; resume with the same data and seed"
+            )
+        self.epoch = int(state["epoch"])
+        self.position = int(state["position"])
