@@ -1,0 +1,61 @@
+"""What the cabinet scenarios share: the cabinet prop, its randomized placement, drawer
+state predicates. Each scenario module (open, close, put-into-drawer...) composes these."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from foam.sim.handles import Sim
+from foam.sim.props import Cabinet, yaw_quat
+from foam.sim.sampling import PoseRange
+from foam.sim.scene import SceneConfig
+
+DRAWERS = ("top", "middle", "bottom")
+# The cabinet stands on the floor; its scenes have no table in front of it.
+CABINET_SCENE = SceneConfig(table=None)
+
+
+@dataclass(frozen=True)
+class CabinetOptions:
+    """The cabinet, where it may stand (centre of its footprint, metres, yaw radians), and how
+    the right arm's tcp faces it: turned ``approach_yaw`` and tilted at least ``min_pitch``
+    (rad) so the arm's wrist stays away from its singularity (joint 5 near zero)."""
+
+    cabinet: Cabinet = field(default_factory=Cabinet)
+    approach_yaw: float = -0.5
+    min_pitch: float = 0.3
+    placement: PoseRange = field(default_factory=lambda: PoseRange(x=(0.82, 0.88), y=(-0.36, -0.26),
+                                                                    yaw=(-0.08, 0.08)))
+
+
+def build_cabinet(spec: mujoco.MjSpec, cabinet: Cabinet) -> None:
+    cabinet.build(spec.worldbody)
+
+
+def place_cabinet(sim: Sim, options: CabinetOptions, rng: np.random.Generator) -> None:
+    xy, yaw = options.placement.sample(rng)
+    sim.set_mocap_pose(options.cabinet.name, np.array([*xy, 0.0]), yaw_quat(yaw))
+    for drawer in options.cabinet.drawers:
+        sim.set_joint_value(options.cabinet.drawer_joint(drawer), 0.0)
+
+
+def drawer_opening(sim: Sim, cabinet: Cabinet, drawer: str) -> float:
+    return sim.joint_value(cabinet.drawer_joint(drawer))
+
+
+def pull_direction(sim: Sim, cabinet: Cabinet) -> np.ndarray:
+    """Unit vector along which the drawers open: the cabinet's -x axis, horizontal."""
+    mocap = sim.model.body(cabinet.name).mocapid[0]
+    rot = np.empty(9)
+    mujoco.mju_quat2Mat(rot, sim.data.mocap_quat[mocap])
+    u = -rot.reshape(3, 3)[:, 0]
+    u[2] = 0.0
+    return u / np.linalg.norm(u)
+
+
+def gripper_touches(sim: Sim, side: str, body: str) -> bool:
+    body_id = sim.model.body(body).id
+    return any(sim.geoms_touch(pad, body_id) for pad in sim.arms[side].pad_geoms)
