@@ -16,7 +16,6 @@ from foam.data import dataset as dataset_module
 from foam.data.dataset import (
     EpisodeDataset,
     ResumableSampler,
-    describe_episodes,
     resize_frames,
     split_episodes,
 )
@@ -154,20 +153,6 @@ def test_unknown_camera_or_task_is_refused(files: list[Path]) -> None:
         make_dataset(files, cameras=("wrist_right",))
     with pytest.raises(ValueError, match="missing from task_names"):
         make_dataset(files, task_names=["pick_left_red_block"])
-
-
-def test_describe_episodes(files: list[Path]) -> None:
-    info = describe_episodes(files)
-    assert info.cameras == ("head", "wrist_left") and info.image_size == (48, 64)
-    assert (info.max_length, info.episodes, info.steps, info.fps) == (30, 3, 84, 50)
-    assert info.tasks == ("open_top_drawer", "pick_left_red_block")
-
-
-def test_describe_episodes_names_a_file_recorded_differently(files: list[Path]) -> None:
-    recorded_smaller = synthetic_episode(np.random.default_rng(1), image_size=(32, 32), cameras=("head", "wrist_left"))
-    odd = write_episode(files[0].parent / "odd.hdf5", recorded_smaller)
-    with pytest.raises(ValueError, match="odd.hdf5 has image_size=\\(32, 32\\)"):
-        describe_episodes([*files, odd])
 
 
 def test_resize_frames_keeps_flat_colours_and_dtype() -> None:

@@ -22,6 +22,7 @@ from foam.data.episode import (
     Episode,
     EpisodeError,
     check_dir,
+    describe_episodes,
     episode_files,
     read_episode,
     read_info,
@@ -87,6 +88,23 @@ def test_zstd_codec_round_trips(tmp_path: Path, episode: Episode) -> None:
 def test_read_info_reads_metadata(written: Path) -> None:
     info = read_info(written)
     assert (info.length, info.cameras, info.image_size, info.seed) == (30, ("head",), (48, 64), 11)
+
+
+def test_describe_episodes_summarises_a_set_of_files(tmp_path: Path) -> None:
+    rng = np.random.default_rng(1)
+    for index, (length, task) in enumerate(((30, "b_task"), (24, "a_task"))):
+        episode = synthetic_episode(rng, length=length, cameras=("head", "wrist_left"), task=task)
+        write_episode(tmp_path / f"ep{index}.hdf5", episode)
+    info = describe_episodes(episode_files(tmp_path))
+    assert info.cameras == ("head", "wrist_left") and info.image_size == (48, 64)
+    assert (info.max_length, info.episodes, info.steps, info.fps, info.state_dim) == (30, 2, 54, 50, 14)
+    assert info.tasks == ("a_task", "b_task")
+
+
+def test_describe_episodes_names_a_file_recorded_differently(written: Path) -> None:
+    odd = write_episode(written.parent / "odd.hdf5", synthetic_episode(np.random.default_rng(1), image_size=(32, 32)))
+    with pytest.raises(ValueError, match="odd.hdf5 has image_size=\\(32, 32\\) but episode_000.hdf5 has \\(48, 64\\)"):
+        describe_episodes([written, odd])
 
 
 def test_read_without_images_still_has_goal(written: Path, episode: Episode) -> None:

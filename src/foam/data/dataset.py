@@ -37,7 +37,7 @@ from torch.utils.data import Dataset, Sampler
 from foam.data.episode import (
     GOAL_CAMERA,
     STATE_DIM,
-    EpisodeInfo,
+    check_consistent,
     files_fingerprint,
     iter_frames,
     read_episode,
@@ -54,52 +54,6 @@ class InstructionEmbeddings(Protocol):
     """Anything that maps an instruction to its (384,) embedding, e.g. an InstructionTable."""
 
     def __getitem__(self, instruction: str) -> np.ndarray: ...
-
-
-@dataclass(frozen=True)
-class DatasetInfo:
-    """What a set of episode files holds, as the policy and evaluator need to know it."""
-
-    cameras: tuple[str, ...]
-    image_size: tuple[int, int]  # as recorded (H, W)
-    state_dim: int
-    action_dim: int
-    fps: int
-    max_length: int
-    tasks: tuple[str, ...]
-    episodes: int
-    steps: int
-
-
-def describe_episodes(files: Sequence[str | Path]) -> DatasetInfo:
-    """Shapes and tasks of ``files``; raises naming the first file that disagrees with the first."""
-    infos = [read_info(path) for path in files]
-    if not infos:
-        raise ValueError("no episode files given")
-    _check_consistent(infos)
-    first = infos[0]
-    return DatasetInfo(
-        cameras=first.cameras,
-        image_size=first.image_size,
-        state_dim=STATE_DIM,
-        action_dim=STATE_DIM,
-        fps=first.fps,
-        max_length=max(info.length for info in infos),
-        tasks=tuple(sorted({info.task for info in infos})),
-        episodes=len(infos),
-        steps=sum(info.length for info in infos),
-    )
-
-
-def _check_consistent(infos: Sequence[EpisodeInfo]) -> None:
-    first = infos[0]
-    for info in infos[1:]:
-        for name in ("cameras", "image_size", "fps"):
-            if getattr(info, name) != getattr(first, name):
-                raise ValueError(
-                    f"{info.path.name} has {name}={getattr(info, name)} but {first.path.name} has "
-                    f"{getattr(first, name)}; train on episodes recorded with the same settings"
-                )
 
 
 def split_episodes(
@@ -264,7 +218,7 @@ class EpisodeDataset(Dataset):
         self.image_size = (int(image_size[0]), int(image_size[1]))
         self.cameras = tuple(cameras)
         self.episodes = [read_info(path) for path in self.files]
-        _check_consistent(self.episodes)
+        check_consistent(self.episodes)
         absent = [camera for camera in self.cameras if camera not in self.episodes[0].cameras]
         if absent:
             raise ValueError(f"cameras {absent} are not recorded; the episodes have {list(self.episodes[0].cameras)}")

@@ -458,6 +458,53 @@ def read_info(path: str | Path) -> EpisodeInfo:
         )
 
 
+@dataclass(frozen=True)
+class DatasetInfo:
+    """What a set of episode files holds, as the policy and evaluator need to know it."""
+
+    cameras: tuple[str, ...]
+    image_size: tuple[int, int]  # as recorded (H, W)
+    state_dim: int
+    action_dim: int
+    fps: int
+    max_length: int
+    tasks: tuple[str, ...]
+    episodes: int
+    steps: int
+
+
+def describe_episodes(files: Sequence[str | Path]) -> DatasetInfo:
+    """Shapes and tasks of ``files``; raises naming the first file that disagrees with the first."""
+    infos = [read_info(path) for path in files]
+    if not infos:
+        raise ValueError("no episode files given")
+    check_consistent(infos)
+    first = infos[0]
+    return DatasetInfo(
+        cameras=first.cameras,
+        image_size=first.image_size,
+        state_dim=STATE_DIM,
+        action_dim=STATE_DIM,
+        fps=first.fps,
+        max_length=max(info.length for info in infos),
+        tasks=tuple(sorted({info.task for info in infos})),
+        episodes=len(infos),
+        steps=sum(info.length for info in infos),
+    )
+
+
+def check_consistent(infos: Sequence[EpisodeInfo]) -> None:
+    """Raise naming the first file whose cameras, image size or fps differ from the first file's."""
+    first = infos[0]
+    for info in infos[1:]:
+        for name in ("cameras", "image_size", "fps"):
+            if getattr(info, name) != getattr(first, name):
+                raise ValueError(
+                    f"{info.path.name} has {name}={getattr(info, name)} but {first.path.name} has "
+                    f"{getattr(first, name)}; train on episodes recorded with the same settings"
+                )
+
+
 def iter_frames(path: str | Path, camera: str, batch_size: int = 32) -> Iterator[np.ndarray]:
     """Frames of one camera in order, ``batch_size`` at a time, so a whole video never sits in memory."""
     with _open(Path(path)) as file:
