@@ -14,7 +14,8 @@ from foam.data.view import view_episode
 
 
 def test_view_writes_a_video_and_a_joint_plot(tmp_path: Path) -> None:
-    episode = synthetic_episode(np.random.default_rng(0), length=12, image_size=(48, 64), cameras=("wrist_left", "head"))
+    rng = np.random.default_rng(0)
+    episode = synthetic_episode(rng, length=12, image_size=(48, 64), cameras=("wrist_left", "head"))
     path = write_episode(tmp_path / "episode_007.hdf5", episode)
     view = view_episode(path, tmp_path / "view")
     assert view.video == tmp_path / "view/episode_007.mp4"

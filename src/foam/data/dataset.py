@@ -9,8 +9,9 @@ A sample (after default collate each value gains a leading batch dimension)::
     action                 (k, 14) float32, raw: steps t..t+k-1, past the episode end the last
                            action repeated
     action_pad             (k,) bool, True where padded
-    goal_index             () int64 = n_valid - 1, the chunk position of the episode's last step
-                           when the chunk reaches it (the query the foresight head reads)
+    goal_index             () int64 = n_valid - 1, the last unpadded chunk position: the episode's
+                           last step whenever the chunk reaches the end (always when k >= T);
+                           the decoder query the foresight head reads
     task_id                () int64, index into ``task_names``
 
 Decoding and resizing 480x640 frames is far slower than training on them, so frames are resized
@@ -21,6 +22,7 @@ live frames with the same :func:`resize_frames` so the policy sees the same pixe
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import zlib
@@ -98,7 +100,7 @@ def resize_frames(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 @dataclass(frozen=True)
 class FrameCache:
-    """Resized frames of a set of episodes: ``frames`` (steps, n_cam, h, w, 3), ``goals`` (episodes, h, w, 3)."""
+    """Resized frames: ``frames`` (steps, n_cam, h, w, 3) and ``goals`` (episodes, h, w, 3), uint8."""
 
     frames: np.ndarray
     goals: np.ndarray
@@ -137,7 +139,7 @@ def load_or_build_frame_cache(
 
 def _cache_key(files: Sequence[str | Path], cameras: Sequence[str], image_size: tuple[int, int]) -> str:
     spec = json.dumps([files_fingerprint(files), list(cameras), list(image_size), RESIZE_VERSION])
-    return f"{zlib.crc32(spec.encode()):08x}"
+    return hashlib.sha256(spec.encode()).hexdigest()[:16]
 
 
 def _build_frame_cache(
@@ -222,7 +224,8 @@ class EpisodeDataset(Dataset):
         absent = [camera for camera in self.cameras if camera not in self.episodes[0].cameras]
         if absent:
             raise ValueError(f"cameras {absent} are not recorded; the episodes have {list(self.episodes[0].cameras)}")
-        self.task_names = tuple(task_names) if task_names is not None else tuple(sorted({e.task for e in self.episodes}))
+        recorded_tasks = {episode.task for episode in self.episodes}
+        self.task_names = tuple(task_names) if task_names is not None else tuple(sorted(recorded_tasks))
         unknown = sorted({e.task for e in self.episodes} - set(self.task_names))
         if unknown:
             raise ValueError(f"tasks {unknown} are missing from task_names")

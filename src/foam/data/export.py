@@ -242,7 +242,8 @@ class _Exporter:
                 "names": ["height", "width", "channels"],
                 "info": dict(video_info),
             }
-        features.update({name: {"dtype": dtype, "shape": [1], "names": None} for name, dtype in _INDEX_FEATURES.items()})
+        for name, dtype in _INDEX_FEATURES.items():
+            features[name] = {"dtype": dtype, "shape": [1], "names": None}
         return features
 
     def _write_meta(self, rows: list[dict[str, Any]], stats: dict[str, dict[str, np.ndarray]]) -> None:
@@ -311,7 +312,9 @@ def _tasks_table(tasks: dict[str, int]) -> Any:
     as LeRobot's ``load_tasks`` expects (``tasks.loc[task].task_index``)."""
     import pyarrow as pa
 
-    table = pa.table({"task_index": pa.array(list(tasks.values()), pa.int64()), "task": pa.array(list(tasks), pa.string())})
+    table = pa.table(
+        {"task_index": pa.array(list(tasks.values()), pa.int64()), "task": pa.array(list(tasks), pa.string())}
+    )
     pandas_metadata = {
         "index_columns": ["task"],
         "column_indexes": [
@@ -405,7 +408,10 @@ def _table_stats(table: Any) -> dict[str, dict[str, np.ndarray]]:
     stats = {}
     for name in table.column_names:
         column = table.column(name).combine_chunks()
-        values = column.flatten().to_numpy().reshape(len(column), -1) if name in _VECTOR_FEATURES else column.to_numpy()[:, None]
+        if name in _VECTOR_FEATURES:
+            values = column.flatten().to_numpy().reshape(len(column), -1)
+        else:
+            values = column.to_numpy()[:, None]
         stats[name] = _feature_stats(values.astype(np.float64), axis=0)
     return stats
 

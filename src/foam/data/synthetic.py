@@ -88,7 +88,9 @@ def _static_scene(rng: np.random.Generator, u: np.ndarray, v: np.ndarray) -> np.
     return scene
 
 
-def _draw_arm(frame: np.ndarray, u: np.ndarray, v: np.ndarray, shoulder: tuple[float, float], hand: tuple[float, float]) -> None:
+def _draw_arm(
+    frame: np.ndarray, u: np.ndarray, v: np.ndarray, shoulder: tuple[float, float], hand: tuple[float, float]
+) -> None:
     """A shaded capsule from shoulder to hand, drawn only inside its bounding box (it is cheap)."""
     radius = 0.03
     height, width = u.shape

@@ -46,7 +46,8 @@ def _write_video(path: Path, episode: Episode, out: Path) -> Path:
         for batches in zip(*streams, strict=True):
             for frames in zip(*batches, strict=True):
                 panel = np.concatenate(frames, axis=1)
-                writer.write(compose_rollout_frame(panel, _letterbox(goal, panel.shape), episode.instruction, step, None))
+                goal_panel = _letterbox(goal, panel.shape)
+                writer.write(compose_rollout_frame(panel, goal_panel, episode.instruction, step, success=None))
                 step += 1
     return out
 
