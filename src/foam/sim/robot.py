@@ -123,7 +123,7 @@ class RobotParams:
     # Home joints per arm: the gripper pointing down in front of its shoulder.
     # Home joints of the left arm (elbow up and out, gripper pointing down in front of the
     # shoulder); the right arm's home is its mirror image (``home_joints``).
-    home: tuple[float, ...] = (0.367, -2.549, -2.141, 1.549, 2.774, 0.0)
+    home: tuple[float, ...] = (0.2576, -1.824, -2.4494, 1.1318, 2.884, 0.0)
     rgba: tuple[float, float, float, float] = (0.72, 0.74, 0.78, 1.0)
     accent_rgba: tuple[float, float, float, float] = (0.15, 0.35, 0.65, 1.0)
 

@@ -32,7 +32,7 @@ class TableConfig:
     size: tuple[float, float] = (0.42, 1.10)
     top: float = 0.06
     thickness: float = 0.03
-    rgba: tuple[float, float, float, float] = (0.80, 0.78, 0.74, 1.0)
+    rgba: tuple[float, float, float, float] = (0.62, 0.52, 0.42, 1.0)
     friction: float = 0.8
 
 
@@ -40,7 +40,7 @@ class TableConfig:
 class CameraConfig:
     """The head camera: fixed above the robot, looking forward and down (ref: fovy 78°, 67°)."""
 
-    pos: tuple[float, float, float] = (-0.06, 0.0, 1.15)
+    pos: tuple[float, float, float] = (0.02, 0.0, 0.92)
     pitch_deg: float = 67.0
     fovy: float = 78.0
 
@@ -65,7 +65,7 @@ class SceneConfig:
     floor_rgb2: tuple[float, float, float] = (0.27, 0.29, 0.33)
     shadows: bool = False
     wrist_cameras: bool = False
-    light_intensity: float = 0.7
+    light_intensity: float = 0.55
     head: CameraConfig = field(default_factory=CameraConfig)
     robot: RobotParams = field(default_factory=RobotParams)
 
@@ -96,8 +96,8 @@ def _add_environment(spec: mujoco.MjSpec, scene: SceneConfig) -> None:
                     world.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.02, 0.02, leg_height / 2],
                                    pos=[x + sx * (table.size[0] / 2 - 0.03), y + sy * (table.size[1] / 2 - 0.03),
                                         leg_height / 2], rgba=table.rgba, contype=0, conaffinity=0)
-    spec.visual.headlight.ambient = [0.25, 0.25, 0.25]
-    spec.visual.headlight.diffuse = [0.25, 0.25, 0.25]
+    spec.visual.headlight.ambient = [0.2, 0.2, 0.2]
+    spec.visual.headlight.diffuse = [0.15, 0.15, 0.15]
     spec.visual.headlight.specular = [0.0, 0.0, 0.0]
     key = world.add_light(name="key", pos=[0.6, 0.4, 2.0], dir=[-0.2, -0.2, -1.0],
                           diffuse=[scene.light_intensity] * 3, specular=[0.2, 0.2, 0.2])

@@ -127,5 +127,5 @@ def go_home(home_pos: np.ndarray, home_rot: np.ndarray, home_joints: np.ndarray,
             steps: int = Timing.home) -> list[Waypoint]:
     """Back along a straight tcp path to the home pose (away from what the arm worked on), then
     settle exactly on the home joints (a no-op when IK stayed on the home branch)."""
-    return [Waypoint(home_pos, home_rot, gripper, steps * 3 // 4, "home"),
-            Waypoint(None, None, gripper, steps // 4, "settle", joints=np.asarray(home_joints))]
+    return [Waypoint(home_pos, home_rot, gripper, steps * 5 // 8, "home"),
+            Waypoint(None, None, gripper, steps // 2, "settle", joints=np.asarray(home_joints))]

@@ -1,0 +1,5 @@
+import sys
+
+from foam.cli import main
+
+sys.exit(main())

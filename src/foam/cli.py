@@ -1,0 +1,147 @@
+"""The `foam` command line. Each subcommand parses, calls one library function, prints."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+
+class UsageError(Exception):
+    """Bad input from the user: printed as one line, exit status 2."""
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    try:
+        height, width = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size {text!r} is not HxW, e.g. 480x640") from None
+    if height <= 0 or width <= 0:
+        raise argparse.ArgumentTypeError(f"size {text!r} must be positive")
+    return height, width
+
+
+def _atomic_png(path: Path, image) -> None:
+    import imageio.v3 as iio
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    iio.imwrite(tmp, image, extension=".png")
+    os.replace(tmp, path)
+
+
+def cmd_tasks(args: argparse.Namespace) -> None:
+    import foam
+
+    specs = foam.select_tasks(args.select) if args.select else foam.tasks()
+    if args.json:
+        print(json.dumps([t.to_dict() for t in specs]))
+        return
+    width = max(len(t.name) for t in specs)
+    for t in specs:
+        print(f"{t.name:<{width}}  {t.category:<8} {t.arms:<5}  {t.instruction}")
+    print(f"{len(specs)} tasks", file=sys.stderr)
+
+
+def cmd_render(args: argparse.Namespace) -> None:
+    import dataclasses
+
+    import foam
+    from foam.sim.registry import get_scenario
+
+    task = foam.get_task(args.task)
+    scene = dataclasses.replace(get_scenario(task.scenario).scene, shadows=args.shadows)
+    env = foam.make(args.task, image_size=args.size, cameras=(args.camera,), scene=scene)
+    observation, _ = env.reset(seed=args.seed)
+    out = Path(args.out)
+    _atomic_png(out, observation["images"][args.camera])
+    env.close()
+    print(f"wrote {out}")
+
+
+def cmd_expert(args: argparse.Namespace) -> None:
+    from tqdm import tqdm
+
+    from foam.sim.registry import select_tasks
+    from foam.sim.rollout import expert_report
+
+    tasks = select_tasks(args.task)
+    reports = []
+    with tqdm(total=len(tasks) * args.episodes, desc="expert", unit="ep", disable=args.json or None,
+              file=sys.stderr) as bar:
+        for task in tasks:
+            bar.set_postfix_str(task.name)
+            reports.append(expert_report(task.name, args.episodes, args.seed, args.workers, progress=bar.update))
+    if args.json:
+        for report in reports:
+            print(json.dumps(report.summary() | {"max_tracking_error": report.max_tracking_error,
+                                                 "rms_tracking_error": report.rms_tracking_error}))
+        return
+    width = max(len(r.task) for r in reports)
+    print(f"{'task':<{width}}  success  rate    max err  rms err (rad)")
+    for r in reports:
+        print(f"{r.task:<{width}}  {r.successes:>3}/{r.episodes:<3}  {r.success_rate:6.1%}  "
+              f"{r.max_tracking_error:7.3f}  {r.rms_tracking_error:7.4f}")
+        for failure in r.failures[:3]:
+            print(f"    seed {failure['seed']}: {failure['reason']}")
+
+
+def cmd_demo(args: argparse.Namespace) -> None:
+    from foam.demo import run_demo
+
+    run_demo(Path(args.out), quick=args.quick)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="foam", description="FoAM benchmark, data, policies and evaluation.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("tasks", help="list the tasks")
+    p.add_argument("select", nargs="*", help="task, scenario or category names, or 'all' (default: every task)")
+    p.add_argument("--json", action="store_true", help="print one JSON list")
+    p.set_defaults(func=cmd_tasks)
+
+    p = sub.add_parser("render", help="image of a task's initial scene")
+    p.add_argument("task")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="PNG file to write")
+    p.add_argument("--size", type=parse_size, default=(480, 640), help="HxW (default 480x640)")
+    p.add_argument("--camera", default="head")
+    p.add_argument("--shadows", action="store_true", help="cast shadows (slow on software renderers)")
+    p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("expert", help="roll out the scripted expert and report its success rate")
+    p.add_argument("task", nargs="+", help="task, scenario or category names, or 'all'")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--seed", type=int, default=0, help="first seed; episodes use seed, seed+1, ...")
+    p.add_argument("--workers", type=int, default=1, help="parallel processes")
+    p.add_argument("--json", action="store_true", help="one JSON object per task")
+    p.set_defaults(func=cmd_expert)
+
+    p = sub.add_parser("demo", help="the small end-to-end job that `make demo` runs")
+    p.add_argument("--out", default="demo_out", help="folder for everything the demo writes")
+    p.add_argument("--quick", action="store_true", help="an even smaller run (for tests)")
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    started = time.time()
+    try:
+        args.func(args)
+    except (UsageError, ValueError, FileNotFoundError, FileExistsError) as error:
+        print(f"foam {args.command}: error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"foam {args.command}: interrupted after {time.time() - started:.0f} s", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
