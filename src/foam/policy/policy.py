@@ -1,0 +1,308 @@
+"""FoamPolicy: the wrapper around PolicyCore that owns normalisation, losses, inference,
+optimiser parameter groups and checkpoints.
+
+Batch contract (a dict of tensors, as the dataset yields it):
+    images                (B, n_cam, 3, H, W) float32 in [0, 1]
+    qpos                  (B, state_dim) float32, raw
+    goal_image            (B, 3, H, W) float32 in [0, 1]        goal-conditioned policies
+    instruction_embedding (B, 384) float32, L2-normalised MiniLM  language-conditioned policies
+    action                (B, k, action_dim) float32, raw        training only
+    action_pad            (B, k) bool, True = padded step        training only
+    goal_index            (B,) int64, goal-aligned query          training with foresight
+    task_id               (B,) int64                              not used by the network
+
+A checkpoint folder holds config.json (the full PolicyConfig), model.safetensors (the core's
+weights, frozen goal encoder included) and stats.json (normalisation statistics); no pickle.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from foam.policy.config import LANGUAGE_EMBEDDING_DIM, PolicyConfig, PolicyFeatures
+from foam.policy.core import PolicyCore
+
+CONFIG_FILE = "config.json"
+WEIGHTS_FILE = "model.safetensors"
+STATS_FILE = "stats.json"
+# Dimensions that barely move (a resting arm, a gripper never used) would otherwise be scaled
+# up by 1/std; ACT clips the same way.
+STD_FLOOR = 1e-2
+FORESIGHT_HUBER_DELTA = 1.0
+
+
+class CheckpointMismatchError(ValueError):
+    """A checkpoint's files disagree with each other (weights vs config, stats vs features)."""
+
+
+@dataclass(frozen=True)
+class NormalizationStats:
+    """Per-dimension mean and std of qpos and action, from the training data."""
+
+    qpos_mean: tuple[float, ...]
+    qpos_std: tuple[float, ...]
+    action_mean: tuple[float, ...]
+    action_std: tuple[float, ...]
+
+    def __post_init__(self):
+        for name in ("qpos_mean", "qpos_std", "action_mean", "action_std"):
+            values = tuple(float(v) for v in getattr(self, name))
+            object.__setattr__(self, name, values)
+            if not all(math.isfinite(v) for v in values):
+                raise ValueError(f"normalisation stats {name} has non-finite values: {values}")
+        for name in ("qpos_std", "action_std"):
+            if any(v < 0 for v in getattr(self, name)):
+                raise ValueError(f"normalisation stats {name} has negative values: {getattr(self, name)}")
+        if len(self.qpos_mean) != len(self.qpos_std) or len(self.action_mean) != len(self.action_std):
+            raise ValueError("normalisation stats: each mean must have the length of its std")
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Mapping[str, Sequence[float]]]) -> NormalizationStats:
+        """From ``{"qpos": {"mean": [...], "std": [...]}, "action": {...}}``; other keys
+        (min, max, other features, as in LeRobot's stats.json) are ignored."""
+        try:
+            return cls(data["qpos"]["mean"], data["qpos"]["std"], data["action"]["mean"], data["action"]["std"])
+        except KeyError as missing:
+            raise ValueError(f"normalisation stats need qpos and action mean and std; missing {missing}") from None
+
+    def to_dict(self) -> dict[str, dict[str, list[float]]]:
+        return {
+            "qpos": {"mean": list(self.qpos_mean), "std": list(self.qpos_std)},
+            "action": {"mean": list(self.action_mean), "std": list(self.action_std)},
+        }
+
+    def check_matches(self, features: PolicyFeatures) -> None:
+        if len(self.qpos_mean) != features.state_dim or len(self.action_mean) != features.action_dim:
+            raise CheckpointMismatchError(
+                f"normalisation stats are for qpos {len(self.qpos_mean)} / action {len(self.action_mean)} "
+                f"dimensions, the config has state_dim={features.state_dim} / action_dim={features.action_dim}"
+            )
+
+    @classmethod
+    def identity(cls, features: PolicyFeatures) -> NormalizationStats:
+        """Mean 0, std 1: for building a model without data (tests, parameter counts)."""
+        s, a = features.state_dim, features.action_dim
+        return cls((0.0,) * s, (1.0,) * s, (0.0,) * a, (1.0,) * a)
+
+
+class FoamPolicy(nn.Module):
+    """Any of the five policies: ``FoamPolicy(PolicyConfig.preset("foam"), stats)``.
+
+    Args:
+        config: the policy's configuration.
+        stats: qpos/action statistics; saved with the checkpoint.
+        load_backbone_weights: load ``config.backbone_weights`` into fresh ResNets.
+    """
+
+    def __init__(self, config: PolicyConfig, stats: NormalizationStats, load_backbone_weights: bool = True):
+        super().__init__()
+        stats.check_matches(config.features)
+        self.config = config
+        self.stats = stats
+        self.core = PolicyCore(config, load_backbone_weights)
+        # Statistics live in stats.json, not in the state dict: one source of truth.
+        for name in ("qpos_mean", "qpos_std", "action_mean", "action_std"):
+            values = torch.tensor(getattr(stats, name))
+            if name.endswith("std"):
+                values = values.clamp(min=STD_FLOOR)
+            self.register_buffer(name, values, persistent=False)
+
+    # Normalisation ----------------------------------------------------------------------
+
+    def normalize_qpos(self, qpos: torch.Tensor) -> torch.Tensor:
+        return (qpos - self.qpos_mean) / self.qpos_std
+
+    def normalize_action(self, action: torch.Tensor) -> torch.Tensor:
+        return (action - self.action_mean) / self.action_std
+
+    def unnormalize_action(self, action: torch.Tensor) -> torch.Tensor:
+        return action * self.action_std + self.action_mean
+
+    # Training ---------------------------------------------------------------------------
+
+    def forward(self, batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+        """Training loss and its terms: {"loss", "l1" (or "mse"), "kl"?, "foresight"?}."""
+        c = self.config
+        self._check_batch(batch, training=True)
+        action_pad = batch["action_pad"]
+        target = self.normalize_action(batch["action"])
+        output = self.core(
+            images=batch["images"],
+            qpos=self.normalize_qpos(batch["qpos"]),
+            instruction=batch.get("instruction_embedding"),
+            goal_image=batch.get("goal_image"),
+            actions=target,
+            action_pad=action_pad,
+            goal_index=batch.get("goal_index") if c.foresight else None,
+        )
+        terms: dict[str, torch.Tensor] = {}
+        # Losses in fp32 whatever autocast did to the network.
+        error = output.actions.float() - target
+        error = error.abs() if c.action_loss == "l1" else error.square()
+        valid = (~action_pad).unsqueeze(-1).to(error.dtype)
+        # A mean over real steps only; ACT averaged over padded steps too, diluting the loss.
+        terms[c.action_loss] = (error * valid).sum() / (valid.sum() * error.shape[-1]).clamp(min=1)
+        loss = c.action_weight * terms[c.action_loss]
+        if output.mu is not None:
+            mu, logvar = output.mu.float(), output.logvar.float()
+            terms["kl"] = (-0.5 * (1 + logvar - mu.square() - logvar.exp())).sum(-1).mean()
+            loss = loss + c.kl_weight * terms["kl"]
+        if c.foresight:
+            goal = output.foresight_target.float()
+            if c.foresight_stop_gradient:
+                goal = goal.detach()
+            terms["foresight"] = F.huber_loss(output.foresight.float(), goal, delta=FORESIGHT_HUBER_DELTA)
+            loss = loss + c.foresight_weight * terms["foresight"]
+        return loss, {"loss": loss.item(), **{name: value.item() for name, value in terms.items()}}
+
+    def parameter_groups(self) -> list[dict]:
+        """AdamW groups: the image backbone at ``backbone_lr``, everything else at ``lr``.
+
+        ``torch.optim.AdamW(policy.parameter_groups())`` is ready to use.
+        """
+        backbone = self.core.backbone_parameters()
+        backbone_ids = {id(p) for p in backbone}
+        rest = [p for p in self.parameters() if p.requires_grad and id(p) not in backbone_ids]
+        c = self.config
+        return [
+            {"name": "main", "params": rest, "lr": c.lr, "weight_decay": c.weight_decay},
+            {"name": "backbone", "params": backbone, "lr": c.backbone_lr, "weight_decay": c.weight_decay},
+        ]
+
+    # Inference --------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def predict_chunk(self, batch: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """The next k actions, raw units, (B, k, action_dim) float32; z = 0 and no dropout.
+
+        Temporal aggregation over successive chunks is ``foam.policy.aggregation``'s job.
+        """
+        self._check_batch(batch, training=False)
+        was_training = self.training
+        self.eval()
+        try:
+            output = self.core(
+                images=batch["images"],
+                qpos=self.normalize_qpos(batch["qpos"]),
+                instruction=batch.get("instruction_embedding"),
+                goal_image=batch.get("goal_image"),
+            )
+        finally:
+            self.train(was_training)
+        return self.unnormalize_action(output.actions.float())
+
+    def _check_batch(self, batch: Mapping[str, torch.Tensor], training: bool) -> None:
+        """Shapes against the config, so a wrong camera list or image size fails by name."""
+        c, f = self.config, self.config.features
+        h, w = f.image_size
+        b = batch["qpos"].shape[0] if "qpos" in batch else None
+        expected = {"images": (b, len(f.cameras), 3, h, w), "qpos": (b, f.state_dim)}
+        if c.goal_image:
+            expected["goal_image"] = (b, 3, h, w)
+        if c.uses_language:
+            expected["instruction_embedding"] = (b, LANGUAGE_EMBEDDING_DIM)
+        if training:
+            expected["action"] = (b, f.chunk_size, f.action_dim)
+            expected["action_pad"] = (b, f.chunk_size)
+            if c.foresight:
+                expected["goal_index"] = (b,)
+        for key, shape in expected.items():
+            if key not in batch:
+                raise KeyError(f"policy {c.policy!r} needs batch[{key!r}] of shape {shape}; got keys {sorted(batch)}")
+            if tuple(batch[key].shape) != shape:
+                raise ValueError(f"batch[{key!r}] has shape {tuple(batch[key].shape)}, policy {c.policy!r} expects {shape}")
+        if training and c.foresight:
+            index = batch["goal_index"]
+            if index.min() < 0 or index.max() >= f.chunk_size:
+                raise ValueError(f"batch['goal_index'] must lie in [0, {f.chunk_size}); got {index.tolist()}")
+
+    # Parameters -------------------------------------------------------------------------
+
+    def num_parameters(self) -> dict[str, int]:
+        return count_parameters(self.core)
+
+    # Checkpoints ------------------------------------------------------------------------
+
+    def save_pretrained(self, directory: str | Path) -> Path:
+        """Write config.json, model.safetensors and stats.json into ``directory``."""
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        (directory / CONFIG_FILE).write_text(self.config.to_json() + "\n")
+        (directory / STATS_FILE).write_text(json.dumps(self.stats.to_dict(), indent=2) + "\n")
+        state = {key: value.detach().contiguous().cpu() for key, value in self.core.state_dict().items()}
+        save_file(state, directory / WEIGHTS_FILE, metadata={"policy": self.config.policy})
+        return directory
+
+    @classmethod
+    def from_pretrained(cls, directory: str | Path, device: str | torch.device = "cpu") -> FoamPolicy:
+        """Load a folder written by ``save_pretrained``; disagreeing files raise
+        CheckpointMismatchError naming what differs."""
+        directory = Path(directory)
+        missing = [name for name in (CONFIG_FILE, WEIGHTS_FILE, STATS_FILE) if not (directory / name).is_file()]
+        if missing:
+            raise FileNotFoundError(f"{directory} is not a policy checkpoint: missing {', '.join(missing)}")
+        try:
+            config = PolicyConfig.from_json((directory / CONFIG_FILE).read_text())
+        except (ValueError, TypeError) as error:
+            raise CheckpointMismatchError(f"{directory / CONFIG_FILE}: {error}") from error
+        try:
+            stats = NormalizationStats.from_dict(json.loads((directory / STATS_FILE).read_text()))
+            stats.check_matches(config.features)
+        except ValueError as error:
+            raise CheckpointMismatchError(f"{directory / STATS_FILE}: {error}") from error
+        policy = cls(config, stats, load_backbone_weights=False)
+        state = load_file(directory / WEIGHTS_FILE)
+        problems = _state_dict_differences(policy.core.state_dict(), state)
+        if problems:
+            raise CheckpointMismatchError(
+                f"{directory / WEIGHTS_FILE} does not match {CONFIG_FILE} (policy {config.policy!r}): " + "; ".join(problems)
+            )
+        policy.core.load_state_dict(state)
+        return policy.to(device)
+
+
+def _state_dict_differences(expected: Mapping[str, torch.Tensor], found: Mapping[str, torch.Tensor], shown: int = 5) -> list[str]:
+    problems = []
+    missing = sorted(set(expected) - set(found))
+    unexpected = sorted(set(found) - set(expected))
+    reshaped = [
+        f"{key} {tuple(found[key].shape)} vs {tuple(expected[key].shape)}"
+        for key in sorted(set(expected) & set(found))
+        if found[key].shape != expected[key].shape
+    ]
+    for label, items in (("missing", missing), ("unexpected", unexpected), ("shape differs (file vs config)", reshaped)):
+        if items:
+            more = f" and {len(items) - shown} more" if len(items) > shown else ""
+            problems.append(f"{len(items)} {label}: {', '.join(items[:shown])}{more}")
+    return problems
+
+
+def count_parameters(core: PolicyCore) -> dict[str, int]:
+    """Trainable parameters in training, and those kept at inference (FA head dropped).
+
+    As in the paper's accounting, the CVAE posterior stays counted at inference (it is part of
+    the checkpoint, though z = 0 there); the frozen goal encoder is not trainable, so not counted.
+    """
+    trainable = sum(p.numel() for p in core.parameters() if p.requires_grad)
+    dropped = sum(p.numel() for p in core.training_only_parameters())
+    return {"trainable_params": trainable, "inference_params": trainable - dropped}
+
+
+def policy_info(policy: str, preset: str = "paper") -> dict:
+    """``{"policy", "preset", "trainable_params", "inference_params"}`` without any data.
+
+    The model is built on the meta device: no memory for weights, no weight files needed.
+    """
+    config = PolicyConfig.preset(policy, preset)
+    with torch.device("meta"):
+        core = PolicyCore(config, load_backbone_weights=False)
+    return {"policy": policy, "preset": preset, **count_parameters(core)}
