@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import subprocess
 from pathlib import Path
 
 import h5py
@@ -16,6 +17,14 @@ from foam.data.export import export_lerobot
 from foam.data.synthetic import synthetic_episode
 
 LENGTHS = (30, 20, 25)
+
+
+def decode_video(path: Path, height: int, width: int) -> np.ndarray:
+    """All frames as (N, height, width, 3) uint8, via one ffmpeg run (no pipes left open)."""
+    ffmpeg = imageio_ffmpeg.get_ffmpeg_exe()
+    command = [ffmpeg, "-v", "error", "-i", str(path), "-f", "rawvideo", "-pix_fmt", "rgb24", "-"]
+    raw = subprocess.run(command, capture_output=True, check=True).stdout
+    return np.frombuffer(raw, np.uint8).reshape(-1, height, width, 3)
 INSTRUCTIONS = ("Pick the left red block", "Open the cabinet top drawer", "Pick the left red block")
 
 
@@ -110,11 +119,7 @@ def test_video_holds_every_frame_in_order(exported: Path, data_dir: Path) -> Non
     path = exported / "videos/observation.images.head/chunk-000/file-000.mp4"
     frames, seconds = imageio_ffmpeg.count_frames_and_secs(str(path))
     assert frames == 75 and seconds == pytest.approx(1.5, abs=0.05)
-    reader = imageio_ffmpeg.read_frames(str(path))
-    meta = next(reader)
-    decoded = np.stack([np.frombuffer(frame, np.uint8).reshape(48, 64, 3) for frame in reader])
-    reader.close()
-    assert meta["size"] == (64, 48)
+    decoded = decode_video(path, 48, 64)
     original = np.concatenate([read_episode(data_dir / f"episode_{i:03d}.hdf5").images["head"] for i in range(3)])
     # Lossy video: close to the recording, and frame 30 is episode 1's first frame, not a neighbour's.
     error = np.abs(decoded.astype(int) - original.astype(int)).mean(axis=(1, 2, 3))

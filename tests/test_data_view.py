@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+import subprocess
 from pathlib import Path
 
 import imageio.v3 as iio
@@ -21,9 +23,10 @@ def test_view_writes_a_video_and_a_joint_plot(tmp_path: Path) -> None:
     assert view.video == tmp_path / "view/episode_007.mp4"
     frames, _ = imageio_ffmpeg.count_frames_and_secs(str(view.video))
     assert frames == 12
-    reader = imageio_ffmpeg.read_frames(str(view.video))
-    width, height = next(reader)["size"]
-    reader.close()
+    probe = subprocess.run(
+        [imageio_ffmpeg.get_ffmpeg_exe(), "-i", str(view.video)], capture_output=True, text=True
+    ).stderr
+    width, height = map(int, re.search(r"(\d{2,})x(\d{2,})", probe).groups())
     # Both cameras side by side, then the goal panel as wide as both.
     assert width == 4 * 64 and height > 48
     plot = iio.imread(view.plot)
