@@ -77,12 +77,15 @@ class FoamEnv(gym.Env):
 
     def _make_observation_space(self) -> gym.spaces.Dict:
         h, w = self.image_size
-        images = gym.spaces.Dict({camera: gym.spaces.Box(0, 255, (h, w, 3), np.uint8) for camera in self.cameras})
-        return gym.spaces.Dict({
+        spaces = {
             "qpos": gym.spaces.Box(-np.inf, np.inf, (ACTION_DIM,), np.float32),
             "qvel": gym.spaces.Box(-np.inf, np.inf, (ACTION_DIM,), np.float32),
-            "images": images,
-        })
+        }
+        # With no cameras there is no "images" entry at all (gymnasium rejects an empty Dict).
+        if self.cameras:
+            spaces["images"] = gym.spaces.Dict(
+                {camera: gym.spaces.Box(0, 255, (h, w, 3), np.uint8) for camera in self.cameras})
+        return gym.spaces.Dict(spaces)
 
     # --- gymnasium API --------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -154,18 +157,20 @@ class FoamEnv(gym.Env):
         return self._renderer.render(self.sim.data, camera)
 
     def _observation(self) -> dict[str, Any]:
-        return {
+        observation = {
             "qpos": self.sim.robot_qpos().astype(np.float32),
             "qvel": self.sim.robot_qvel().astype(np.float32),
-            "images": {camera: self._render_camera(camera) for camera in self.cameras},
         }
+        if self.cameras:
+            observation["images"] = {camera: self._render_camera(camera) for camera in self.cameras}
+        return observation
 
     def _info(self, success: bool) -> dict[str, Any]:
         return {
             "task": self.task.name,
             "instruction": self.task.instruction,
             "seed": self._seed,
-            "initial_state": self._initial_state,
+            "initial_state": None if self._initial_state is None else self._initial_state.copy(),
             "step": self._step,
             "success": bool(success),
             "progress": self.progress(),
