@@ -89,6 +89,44 @@ def cmd_expert(args: argparse.Namespace) -> None:
             print(f"    seed {failure['seed']}: {failure['reason']}")
 
 
+def cmd_record(args: argparse.Namespace) -> None:
+    from foam.data.record import record
+    from foam.sim.registry import select_tasks
+
+    tasks = [t.name for t in select_tasks(args.task)]
+    summary = record(tasks, args.episodes, args.out, seed=args.seed, image_size=args.size,
+                     cameras=tuple(args.cameras.split(",")), workers=args.workers, max_attempts=args.max_attempts)
+    if args.json:
+        print(json.dumps(summary.to_dict()))
+        return
+    print(f"wrote {summary.written} episodes to {summary.out} ({summary.skipped} already there) "
+          f"in {summary.seconds:.0f} s")
+    for task in tasks:
+        print(f"  {task}: {summary.successes[task]} successes in {summary.attempts[task]} attempts")
+
+
+def cmd_data_check(args: argparse.Namespace) -> int:
+    from foam.data.episode import check_dir
+
+    report = check_dir(args.dir, deep=args.deep)
+    print(json.dumps(report.to_dict()) if args.json else report.summary())
+    return 0 if report.ok else 1
+
+
+def cmd_data_view(args: argparse.Namespace) -> None:
+    from foam.data.view import view_episode
+
+    view = view_episode(args.file, args.out)
+    print(f"wrote {view.video}\nwrote {view.plot}")
+
+
+def cmd_data_export(args: argparse.Namespace) -> None:
+    from foam.data.export import export_lerobot
+
+    result = export_lerobot(args.dir, args.out, vcodec=args.vcodec, overwrite=args.overwrite)
+    print(f"wrote {result.root} ({result.episodes} episodes, {result.frames} frames, {result.tasks} tasks)")
+
+
 def cmd_demo(args: argparse.Namespace) -> None:
     from foam.demo import run_demo
 
@@ -121,6 +159,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="one JSON object per task")
     p.set_defaults(func=cmd_expert)
 
+    p = sub.add_parser("record", help="record success-filtered expert episodes")
+    p.add_argument("task", nargs="+", help="task, scenario or category names, or 'all'")
+    p.add_argument("--episodes", type=int, required=True, help="episodes per task")
+    p.add_argument("--out", required=True, help="folder for the .hdf5 files")
+    p.add_argument("--seed", type=int, default=0, help="base seed (episode i tries seed+i first)")
+    p.add_argument("--size", type=parse_size, default=(480, 640), help="camera HxW (default 480x640)")
+    p.add_argument("--cameras", default="head", help="comma-separated cameras (default head)")
+    p.add_argument("--workers", type=int, default=1, help="parallel processes")
+    p.add_argument("--max-attempts", type=int, default=10, help="expert tries per episode before failing")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_record)
+
+    data = sub.add_parser("data", help="episode files: check, view, export").add_subparsers(dest="data_command",
+                                                                                          required=True)
+    p = data.add_parser("check", help="validate every episode file; exit 1 naming each bad file")
+    p.add_argument("dir")
+    p.add_argument("--deep", action="store_true", help="also read every frame (checksums)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_data_check)
+    p = data.add_parser("view", help="mp4 of an episode's cameras and a PNG of its joint trajectories")
+    p.add_argument("file")
+    p.add_argument("--out", default=".", help="folder to write into")
+    p.set_defaults(func=cmd_data_view)
+    p = data.add_parser("export-lerobot", help="write the episodes as a LeRobotDataset v3 folder")
+    p.add_argument("dir")
+    p.add_argument("out")
+    p.add_argument("--vcodec", default="h264", choices=["h264", "libsvtav1"])
+    p.add_argument("--overwrite", action="store_true")
+    p.set_defaults(func=cmd_data_export)
+
     p = sub.add_parser("demo", help="the small end-to-end job that `make demo` runs")
     p.add_argument("--out", default="demo_out", help="folder for everything the demo writes")
     p.add_argument("--quick", action="store_true", help="an even smaller run (for tests)")
@@ -132,15 +200,17 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     started = time.time()
+    from foam.data.record import RecordError
+
     try:
-        args.func(args)
-    except (UsageError, ValueError, FileNotFoundError, FileExistsError) as error:
+        status = args.func(args)
+    except (UsageError, ValueError, FileNotFoundError, FileExistsError, RecordError) as error:
         print(f"foam {args.command}: error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"foam {args.command}: interrupted after {time.time() - started:.0f} s", file=sys.stderr)
         return 130
-    return 0
+    return int(status or 0)
 
 
 if __name__ == "__main__":

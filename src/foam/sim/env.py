@@ -146,6 +146,11 @@ class FoamEnv(gym.Env):
     def success_now(self) -> bool:
         return bool(self.scenario.success(self.sim, self.task, self.options, self.scene))
 
+    @property
+    def initial_state(self) -> np.ndarray | None:
+        """The state the current episode started from (restores it with reset options)."""
+        return None if self._initial_state is None else self._initial_state.copy()
+
     def get_state(self) -> np.ndarray:
         state = np.empty(mujoco.mj_stateSize(self.sim.model, STATE_SPEC))
         mujoco.mj_getState(self.sim.model, self.sim.data, state, STATE_SPEC)
@@ -170,7 +175,7 @@ class FoamEnv(gym.Env):
             "task": self.task.name,
             "instruction": self.task.instruction,
             "seed": self._seed,
-            "initial_state": None if self._initial_state is None else self._initial_state.copy(),
+            "initial_state": self.initial_state,
             "step": self._step,
             "success": bool(success),
             "progress": self.progress(),

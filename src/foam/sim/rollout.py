@@ -31,7 +31,8 @@ class ExpertEpisode:
 def run_expert_episode(env, seed: int, steps: int | None = None, on_step: Callable | None = None) -> ExpertEpisode:
     """Roll the expert out for the env's full episode (``max_steps``), like the recorder does.
 
-    ``on_step(observation, action, info)`` sees every step (the recorder hooks in here).
+    ``on_step(observation, action, next_observation, info)`` sees every step (the recorder
+    hooks in here).
     Success means the predicate held for the hold time at some step.
     """
     from foam import expert
@@ -46,7 +47,7 @@ def run_expert_episode(env, seed: int, steps: int | None = None, on_step: Callab
         action = policy.act(observation)
         next_observation, _, _, _, info = env.step(action)
         if on_step is not None:
-            on_step(observation, action, info)
+            on_step(observation, action, next_observation, info)
         observation = next_observation
         errors.append(np.abs(observation["qpos"][ARM_JOINTS] - action[ARM_JOINTS]))
         if info.get("unstable"):
