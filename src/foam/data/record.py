@@ -34,6 +34,7 @@ class RecordJob:
     cameras: tuple[str, ...]
     max_attempts: int
     max_steps: int
+    options: tuple = ()
 
 
 @dataclass
@@ -76,9 +77,10 @@ def _env_for(job: RecordJob):
     """One env per task and process, reused across that process's episodes."""
     from foam import make
 
-    key = (job.task, job.image_size, job.cameras, job.max_steps)
+    key = (job.task, job.image_size, job.cameras, job.max_steps, job.options)
     if key not in _ENVS:
-        _ENVS[key] = make(job.task, image_size=job.image_size, cameras=job.cameras, max_steps=job.max_steps)
+        _ENVS[key] = make(job.task, image_size=job.image_size, cameras=job.cameras, max_steps=job.max_steps,
+                          options=dict(job.options))
     return _ENVS[key]
 
 
@@ -133,8 +135,10 @@ def _is_complete(path: Path) -> bool:
 
 def record(tasks: list[str], episodes: int, out: str | Path, seed: int = 0, image_size: tuple[int, int] = (480, 640),
            cameras: tuple[str, ...] = ("head",), workers: int = 1, max_attempts: int = 10, max_steps: int = 450,
-           progress: bool = True) -> RecordSummary:
-    """Record ``episodes`` successful expert episodes of each task into ``out/<task>/``.
+           options: dict | None = None, progress: bool = True) -> RecordSummary:
+    """Record ``episodes`` successful expert episodes of each task into ``out/`` (one file each).
+
+    ``options`` are scenario option overrides applied to every task (see ``foam.make``).
 
     Raises RecordError naming the task and the expert's success rate when an episode needs
     more than ``max_attempts`` tries.
@@ -156,7 +160,10 @@ def record(tasks: list[str], episodes: int, out: str | Path, seed: int = 0, imag
             if _is_complete(path):
                 skipped += 1
                 continue
-            jobs.append(RecordJob(task, index, seed, path, tuple(image_size), tuple(cameras), max_attempts, max_steps))
+            for stale in path.parent.glob(f".{path.name}.*.tmp"):
+                stale.unlink()  # left by a recorder that was killed mid-write
+            jobs.append(RecordJob(task, index, seed, path, tuple(image_size), tuple(cameras), max_attempts, max_steps,
+                                  tuple(sorted((options or {}).items()))))
     attempts = {task: 0 for task in tasks}
     successes = {task: 0 for task in tasks}
     written = 0

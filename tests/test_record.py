@@ -1,0 +1,88 @@
+"""Recording: success filtering, bounded retries, worker-independent output, crash safety, resume."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from foam.data.episode import check_dir, read_episode, validate_episode
+from foam.data.record import RecordError, record
+
+TASK = "pick_left_red_block"
+FAST = dict(image_size=(24, 32), max_steps=230, progress=False)
+
+
+def _arrays(folder: Path) -> dict:
+    out = {}
+    for path in sorted(folder.glob("*.hdf5")):
+        episode = read_episode(path)
+        out[path.name] = (episode.seed, episode.qpos, episode.action, episode.images["head"], episode.goal_image)
+    return out
+
+
+def _assert_same(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys() and a
+    for name in a:
+        assert a[name][0] == b[name][0], name
+        for x, y in zip(a[name][1:], b[name][1:]):
+            np.testing.assert_array_equal(x, y)
+
+
+def test_one_and_two_workers_write_identical_episodes(tmp_path):
+    record([TASK], 2, tmp_path / "w1", workers=1, **FAST)
+    record([TASK], 2, tmp_path / "w2", workers=2, **FAST)
+    _assert_same(_arrays(tmp_path / "w1"), _arrays(tmp_path / "w2"))
+    report = check_dir(tmp_path / "w1")
+    assert report.ok, report.summary()
+    episode = read_episode(next((tmp_path / "w1").glob("*.hdf5")))
+    assert episode.task == TASK and episode.instruction == "Pick the left red block"
+    assert episode.qpos.shape == (230, 14) and episode.images["head"].shape == (230, 24, 32, 3)
+
+
+def test_rerun_skips_finished_files(tmp_path):
+    first = record([TASK], 1, tmp_path, **FAST)
+    before = (tmp_path / f"{TASK}_ep00000.hdf5").stat().st_mtime_ns
+    second = record([TASK], 2, tmp_path, **FAST)
+    assert (first.written, second.written, second.skipped) == (1, 1, 1)
+    assert (tmp_path / f"{TASK}_ep00000.hdf5").stat().st_mtime_ns == before
+
+
+def test_collapsing_expert_fails_naming_task_and_rate(tmp_path):
+    # An unreachable lift height makes every attempt fail: the recorder must stop, not loop.
+    with pytest.raises(RecordError, match=rf"task {TASK}: .* 0/3 = 0%"):
+        record([TASK], 1, tmp_path, max_attempts=3, options={"lift_height": 1.0}, **FAST)
+    assert not list(tmp_path.glob("*.hdf5"))
+
+
+def test_killed_recording_leaves_no_whole_looking_file_and_resume_completes(tmp_path):
+    command = [sys.executable, "-m", "foam", "record", TASK, "--episodes", "3", "--out", str(tmp_path / "killed"),
+               "--size", "24x32"]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    killed_dir = tmp_path / "killed"
+    # Kill while a temp file is being written (after at least one finished episode).
+    while time.time() < deadline:
+        temps = list(killed_dir.glob(".*.tmp")) if killed_dir.exists() else []
+        if temps and list(killed_dir.glob("*.hdf5")):
+            break
+        time.sleep(0.02)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    for temp in killed_dir.glob(".*"):
+        assert validate_episode(temp), f"{temp} must not validate as an episode"
+    finished = list(killed_dir.glob("*.hdf5"))
+    assert 1 <= len(finished) < 3
+    assert all(not validate_episode(path) for path in finished)
+    subprocess.run(command, env=env, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    report = check_dir(killed_dir)
+    assert report.ok and len(list(killed_dir.glob("*.hdf5"))) == 3
+    clean = tmp_path / "clean"
+    subprocess.run(command[:-4] + ["--out", str(clean), "--size", "24x32"], env=env, check=True,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    _assert_same(_arrays(killed_dir), _arrays(clean))
