@@ -1,0 +1,43 @@
+import json
+import subprocess
+import sys
+
+import imageio.v3 as iio
+
+from foam.cli import main
+
+
+def test_tasks_json(capsys):
+    assert main(["tasks", "--json"]) == 0
+    tasks = json.loads(capsys.readouterr().out)
+    assert len(tasks) == 18
+    assert {"name", "scenario", "category", "arms", "instruction"} <= set(tasks[0])
+
+
+def test_render_writes_png(tmp_path, capsys):
+    out = tmp_path / "scene.png"
+    assert main(["render", "open_top_drawer", "--seed", "2", "--out", str(out), "--size", "60x80"]) == 0
+    assert iio.imread(out).shape == (60, 80, 3)
+    assert str(out) in capsys.readouterr().out
+
+
+def test_expert_json(capsys):
+    assert main(["expert", "close_top_drawer", "--episodes", "2", "--seed", "1000", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[0])
+    assert result["task"] == "close_top_drawer" and result["episodes"] == 2
+    assert result["successes"] == round(result["success_rate"] * 2)
+
+
+def test_bad_input_is_one_line_and_nonzero(tmp_path):
+    run = subprocess.run([sys.executable, "-m", "foam", "render", "open_tpo_drawer", "--out", str(tmp_path / "x.png")],
+                         capture_output=True, text=True)
+    assert run.returncode == 2
+    assert run.stderr.strip().count("\n") == 0 and "did you mean open_top_drawer" in run.stderr
+    assert not (tmp_path / "x.png").exists()
+    run = subprocess.run([sys.executable, "-m", "foam", "data", "check", str(tmp_path)], capture_output=True, text=True)
+    assert run.returncode != 0
+
+
+def test_import_foam_is_light():
+    code = "import sys, foam; foam.tasks(); print(any(m.startswith(('torch', 'diffusers')) for m in sys.modules))"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "False"
