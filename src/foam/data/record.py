@@ -85,11 +85,11 @@ def _env_for(job: RecordJob):
 
 
 def _rollout(env, seed: int):
-    """One expert episode with observations paired with the actions taken from them."""
+    """One expert episode with observations paired with the actions taken from them (ACT's
+    convention); the goal image is the last recorded head frame."""
     from foam.sim.rollout import run_expert_episode
 
     qpos, qvel, actions, frames = [], [], [], {camera: [] for camera in env.unwrapped.cameras}
-    final = {}
 
     def keep(observation, action, next_observation, info):
         qpos.append(observation["qpos"])
@@ -97,10 +97,9 @@ def _rollout(env, seed: int):
         actions.append(action)
         for camera, image in observation.get("images", {}).items():
             frames[camera].append(image)
-        final["observation"] = next_observation
 
     result = run_expert_episode(env, seed, on_step=keep)
-    return result, env.unwrapped.initial_state, qpos, qvel, actions, frames, final["observation"]
+    return result, env.unwrapped.initial_state, qpos, qvel, actions, frames
 
 
 def record_one(job: RecordJob) -> RecordOutcome:
@@ -111,15 +110,14 @@ def record_one(job: RecordJob) -> RecordOutcome:
     failed = []
     for attempt in range(job.max_attempts):
         seed = record_seed(job.seed, job.index, attempt)
-        result, initial_state, qpos, qvel, actions, frames, final = _rollout(env, seed)
+        result, initial_state, qpos, qvel, actions, frames = _rollout(env, seed)
         if not result.success:
             failed.append(seed)
             continue
         images = {camera: np.stack(stack) for camera, stack in frames.items()}
-        goal = final["images"]["head"] if "head" in final.get("images", {}) else None
         episode = Episode(task=task.name, instruction=task.instruction, scenario=task.scenario,
                           category=task.category, seed=seed, fps=50, qpos=np.stack(qpos), qvel=np.stack(qvel),
-                          action=np.stack(actions), initial_state=initial_state, images=images, goal_image=goal,
+                          action=np.stack(actions), initial_state=initial_state, images=images,
                           extras={"attempt": attempt, "steps_to_success": int(result.steps_to_success)})
         job.path.parent.mkdir(parents=True, exist_ok=True)
         write_episode(job.path, episode, overwrite=True)

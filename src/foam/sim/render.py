@@ -19,7 +19,11 @@ class CameraRenderer:
     def __init__(self, model, height: int, width: int):
         import mujoco
 
+        # The offscreen buffer must hold the image; growing it on the shared model is harmless.
+        model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
+        model.vis.global_.offheight = max(model.vis.global_.offheight, height)
         self.renderer = mujoco.Renderer(model, height=height, width=width)
+        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
 
     def render(self, data, camera: str):
         self.renderer.update_scene(data, camera=camera)

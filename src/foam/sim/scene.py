@@ -51,7 +51,9 @@ class SceneConfig:
 
     Attributes:
         table: the table, or None for scenes without one (props stand on the floor).
-        floor_rgb1, floor_rgb2: the floor's checker colours.
+        floor_rgb1, floor_rgb2: the floor's colour (and second checker colour).
+        floor_texture: draw the floor as a checker texture; off by default because texture
+            sampling doubles the cost of a 480×640 frame on a software renderer.
         shadows: cast shadows; off by default because a software renderer spends most of its
             time on the shadow map (25 frames/s with, 190 without at 480×640).
         wrist_cameras: add a camera on each gripper (``left_wrist``, ``right_wrist``).
@@ -63,6 +65,7 @@ class SceneConfig:
     table: TableConfig | None = field(default_factory=TableConfig)
     floor_rgb1: tuple[float, float, float] = (0.32, 0.34, 0.38)
     floor_rgb2: tuple[float, float, float] = (0.27, 0.29, 0.33)
+    floor_texture: bool = False
     shadows: bool = False
     wrist_cameras: bool = False
     light_intensity: float = 0.55
@@ -77,11 +80,15 @@ class SceneConfig:
 
 def _add_environment(spec: mujoco.MjSpec, scene: SceneConfig) -> None:
     world = spec.worldbody
-    spec.add_texture(name="floor", type=mujoco.mjtTexture.mjTEXTURE_2D, builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
-                     rgb1=scene.floor_rgb1, rgb2=scene.floor_rgb2, width=256, height=256)
-    spec.add_material(name="floor", textures=["", "floor"], texrepeat=[6, 6], reflectance=0.05)
-    world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3, 3, 0.05], material="floor",
-                   contype=ENV_BIT, conaffinity=ENV_BIT | ROBOT_BIT)
+    floor = world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3, 3, 0.05],
+                           rgba=[*scene.floor_rgb1, 1.0], contype=ENV_BIT, conaffinity=ENV_BIT | ROBOT_BIT)
+    if scene.floor_texture:
+        spec.add_texture(name="floor", type=mujoco.mjtTexture.mjTEXTURE_2D,
+                         builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER, rgb1=scene.floor_rgb1, rgb2=scene.floor_rgb2,
+                         width=256, height=256)
+        spec.add_material(name="floor", textures=["", "floor"], texrepeat=[6, 6])
+        floor.material = "floor"
+        floor.rgba = [1, 1, 1, 1]
     if scene.table is not None:
         table = scene.table
         x, y = table.centre
@@ -99,13 +106,20 @@ def _add_environment(spec: mujoco.MjSpec, scene: SceneConfig) -> None:
     spec.visual.headlight.ambient = [0.2, 0.2, 0.2]
     spec.visual.headlight.diffuse = [0.15, 0.15, 0.15]
     spec.visual.headlight.specular = [0.0, 0.0, 0.0]
-    key = world.add_light(name="key", pos=[0.6, 0.4, 2.0], dir=[-0.2, -0.2, -1.0],
+    # Directional lights shade flat surfaces uniformly: cleaner images that compress 2× better.
+    key = world.add_light(name="key", pos=[0.6, 0.4, 2.0], dir=[-0.2, -0.2, -1.0], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
                           diffuse=[scene.light_intensity] * 3, specular=[0.2, 0.2, 0.2])
     key.castshadow = scene.shadows
-    fill = world.add_light(name="fill", pos=[-0.5, -0.8, 1.6], dir=[0.6, 0.5, -0.8], diffuse=[0.3, 0.3, 0.3],
+    fill = world.add_light(name="fill", pos=[-0.5, -0.8, 1.6], dir=[0.6, 0.5, -0.8], diffuse=[0.3, 0.3, 0.3], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
                            specular=[0.0, 0.0, 0.0])
     fill.castshadow = False
-    spec.visual.quality.shadowsize = 2048
+    # Software-renderer costs, measured (ms per 120×160 frame): 4× multisampling 40 → 13,
+    # a reflective floor doubles the pass, fine tessellation 7 → 3; the shadow map alone is
+    # 38 ms, so it is only allocated when shadows are on.
+    spec.visual.quality.shadowsize = 2048 if scene.shadows else 0
+    spec.visual.quality.offsamples = 0
+    spec.visual.quality.numslices = 12
+    spec.visual.quality.numstacks = 6
     head = scene.head
     pitch = math.radians(head.pitch_deg)
     # Camera looks along its -z; image x points to the robot's right (-y world).
@@ -129,8 +143,8 @@ def build_spec(scenario: Scenario, options: object, scene: SceneConfig) -> mujoc
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     spec.option.noslip_iterations = 2
-    spec.visual.global_.offwidth = 1280
-    spec.visual.global_.offheight = 960
+    spec.visual.global_.offwidth = 640
+    spec.visual.global_.offheight = 480
     _add_environment(spec, scene)
     add_torso(spec.worldbody, scene.robot)
     for side in ARMS:
