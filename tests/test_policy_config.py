@@ -12,7 +12,8 @@ def test_every_preset_builds_and_survives_a_json_round_trip(policy, preset):
     assert config.policy == policy
     restored = PolicyConfig.from_json(config.to_json())
     assert restored == config
-    assert isinstance(restored.features.image_size, tuple) and isinstance(restored.film_stages, tuple)
+    assert isinstance(restored.features.image_size, tuple)
+    assert isinstance(restored.film_stages, tuple)
 
 
 def test_presets_differ_as_the_paper_table_says():
@@ -23,7 +24,8 @@ def test_presets_differ_as_the_paper_table_says():
     assert mt.uses_language and not mt.goal_image and not mt.posterior_uses_qpos
     assert baku.trunk == "causal" and baku.features.chunk_size == 10 and not baku.use_cvae
     assert (foam.action_weight, foam.foresight_weight, foam.kl_weight) == (1.0, 2.0, 10.0)
-    assert (foam.n_encoder_layers, foam.n_decoder_layers, foam.d_model, foam.ffn_dim) == (4, 7, 512, 3200)
+    trunk = (foam.n_encoder_layers, foam.n_decoder_layers, foam.d_model, foam.ffn_dim)
+    assert trunk == (4, 7, 512, 3200)
 
 
 def test_unknown_names_fail_listing_the_known_ones():
@@ -39,10 +41,10 @@ def test_unknown_names_fail_listing_the_known_ones():
     ("changes", "message"),
     [
         ({"n_heads": 7}, "n_heads=7 .*divide d_model=512"),
-        ({"goal_encoder": "frozen", "backbone_weights": None}, "goal_encoder='frozen'.*meaningless"),
+        ({"backbone_weights": None}, "goal_encoder='frozen'.*meaningless"),
         ({"goal_encoder": "cached"}, "goal_encoder='cached'.*frozen, shared, trainable"),
         ({"film_stages": (5,)}, "film_stages=\\(5,\\).*1..4"),
-        ({"backbone_width": 32}, "backbone_weights='imagenet'.*backbone_width=64"),
+        ({"backbone_width": 32}, "backbone_weights=.imagenet.*backbone_width=64"),
         ({"goal_image": False}, "foresight=True.*goal_image=True"),
         ({"token_dim": 256}, "token_dim=256.*d_model=512"),
         ({"trunk": "causal"}, "n_encoder_layers=4.*decoder-only"),

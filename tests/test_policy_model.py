@@ -123,7 +123,8 @@ def test_every_decoder_layer_is_on_the_path_to_the_loss(name):
         for pname, param in ffn.named_parameters():
             assert param.grad is not None and param.grad.abs().sum() > 0, f"layer {index} {pname}"
         if core.config.trunk == "encoder_decoder":
-            assert layer.cross_attn.in_proj_weight.grad.abs().sum() > 0, f"layer {index} cross-attention"
+            cross = layer.cross_attn.in_proj_weight.grad
+            assert cross.abs().sum() > 0, f"layer {index} cross-attention"
 
 
 def _changed(name, key, replacement) -> float:
@@ -205,7 +206,9 @@ def test_stop_gradient_keeps_the_foresight_target_from_moving():
     grads = {}
     for stop_gradient in (True, False):
         # Same seed, same weights; only the foresight loss, so its target path is isolated.
-        policy, batch = build("foam", foresight_stop_gradient=stop_gradient, action_weight=0.0, kl_weight=0.0)
+        policy, batch = build(
+            "foam", foresight_stop_gradient=stop_gradient, action_weight=0.0, kl_weight=0.0
+        )
         policy.eval()
         torch.manual_seed(2)
         loss, _ = policy(batch)
@@ -222,7 +225,8 @@ def test_checkpoint_round_trip_gives_identical_predictions(tmp_path):
         policy.eval()
         expected = policy.predict_chunk(inference_batch(batch))
         folder = policy.save_pretrained(tmp_path / name)
-        assert sorted(p.name for p in folder.iterdir()) == ["config.json", "model.safetensors", "stats.json"]
+        files = sorted(p.name for p in folder.iterdir())
+        assert files == ["config.json", "model.safetensors", "stats.json"]
         loaded = FoamPolicy.from_pretrained(folder)
         assert loaded.config == policy.config and loaded.stats == policy.stats
         assert torch.equal(loaded.predict_chunk(inference_batch(batch)), expected)
@@ -234,7 +238,8 @@ def test_loading_mismatched_files_fails_clearly(tmp_path):
     config_text = (folder / "config.json").read_text()
 
     (folder / "config.json").write_text(tiny_config("foam_no_fa").to_json())
-    with pytest.raises(CheckpointMismatchError, match="does not match config.json.*unexpected: foresight_head"):
+    mismatch = "does not match config.json.*unexpected: foresight_head"
+    with pytest.raises(CheckpointMismatchError, match=mismatch):
         FoamPolicy.from_pretrained(folder)
 
     (folder / "config.json").write_text(tiny_config("foam", d_model=64, token_dim=64).to_json())
@@ -268,7 +273,8 @@ def test_normalisation_uses_the_given_stats_and_floors_tiny_std():
 
 def test_batch_shapes_are_checked_against_the_config():
     policy, batch = build("foam")
-    with pytest.raises(ValueError, match="batch\\['images'\\] has shape .* expects \\(4, 1, 3, 32, 40\\)"):
+    wrong_size = "batch\\['images'\\] has shape .* expects \\(4, 1, 3, 32, 40\\)"
+    with pytest.raises(ValueError, match=wrong_size):
         policy.predict_chunk(dict(inference_batch(batch), images=batch["images"][..., :32]))
     with pytest.raises(KeyError, match="needs batch\\['goal_image'\\]"):
         policy.predict_chunk({k: v for k, v in inference_batch(batch).items() if k != "goal_image"})
@@ -332,9 +338,13 @@ def test_missing_imagenet_weights_give_one_notice_not_a_crash(tmp_path, monkeypa
     vision.notice_once.cache_clear()
     with caplog.at_level(logging.WARNING, logger="foam.policy.vision"):
         for _ in range(2):
-            build("foam", backbone_width=64, backbone_norm="frozen_batch", goal_encoder="frozen", backbone_weights="imagenet")
+            build(
+                "foam", backbone_width=64, backbone_norm="frozen_batch", goal_encoder="frozen",
+                backbone_weights="imagenet",
+            )
     notices = [r.getMessage() for r in caplog.records]
-    assert len(notices) == 1 and "ImageNet weights not found" in notices[0] and "\n" not in notices[0]
+    assert len(notices) == 1, notices
+    assert "ImageNet weights not found" in notices[0] and "\n" not in notices[0]
     vision.imagenet_resnet18_state.cache_clear()
     vision.notice_once.cache_clear()
 

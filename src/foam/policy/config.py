@@ -61,11 +61,11 @@ class PolicyFeatures:
         # JSON gives lists; the dataclass is frozen, so normalise through object.__setattr__.
         object.__setattr__(self, "cameras", tuple(self.cameras))
         object.__setattr__(self, "image_size", tuple(self.image_size))
-        if not self.cameras or len(set(self.cameras)) != len(self.cameras) or not all(
-            isinstance(c, str) and c for c in self.cameras
-        ):
+        named = all(isinstance(c, str) and c for c in self.cameras)
+        if not self.cameras or len(set(self.cameras)) != len(self.cameras) or not named:
             _fail("cameras", self.cameras, "need one or more distinct non-empty names")
-        if len(self.image_size) != 2 or not all(isinstance(s, int) and s >= 32 for s in self.image_size):
+        sizes_ok = all(isinstance(s, int) and s >= 32 for s in self.image_size)
+        if len(self.image_size) != 2 or not sizes_ok:
             _fail("image_size", self.image_size, "need (H, W), integers >= 32")
         for name in ("state_dim", "action_dim", "chunk_size"):
             value = getattr(self, name)
@@ -192,61 +192,74 @@ class PolicyConfig:
         self._check_vision()
         self._check_trunk()
 
+    def _reject(self, name: str, allowed: str) -> None:
+        _fail(name, getattr(self, name), allowed)
+
     def _check_sizes(self):
-        positive = ("backbone_width", "token_dim", "d_model", "n_heads", "ffn_dim", "n_decoder_layers", "latent_dim")
+        positive = (
+            "backbone_width", "token_dim", "d_model", "n_heads", "ffn_dim", "n_decoder_layers",
+            "latent_dim",
+        )
         for name in positive:
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
-                _fail(name, value, "need a positive integer")
+                self._reject(name, "need a positive integer")
         if self.d_model % self.n_heads:
-            _fail("n_heads", self.n_heads, f"must divide d_model={self.d_model}")
+            self._reject("n_heads", f"must divide d_model={self.d_model}")
         if not 0.0 <= self.dropout < 1.0:
-            _fail("dropout", self.dropout, "need 0 <= dropout < 1")
-        for name in ("action_weight", "kl_weight", "foresight_weight", "lr", "backbone_lr", "weight_decay"):
+            self._reject("dropout", "need 0 <= dropout < 1")
+        non_negative = (
+            "action_weight", "kl_weight", "foresight_weight", "lr", "backbone_lr", "weight_decay"
+        )
+        for name in non_negative:
             if getattr(self, name) < 0:
-                _fail(name, getattr(self, name), "must be >= 0")
+                self._reject(name, "must be >= 0")
         if self.use_cvae and self.n_posterior_layers < 1:
-            _fail("n_posterior_layers", self.n_posterior_layers, "the CVAE posterior needs at least one layer")
+            self._reject("n_posterior_layers", "the CVAE posterior needs >= 1 layer")
 
     def _check_vision(self):
         if self.backbone_stages not in (1, 2, 3, 4):
-            _fail("backbone_stages", self.backbone_stages, "ResNet-18 has stages 1-4")
-        if any(s not in range(1, self.backbone_stages + 1) for s in self.film_stages) or len(
-            set(self.film_stages)
-        ) != len(self.film_stages):
-            _fail("film_stages", self.film_stages, f"distinct stages within 1..{self.backbone_stages}")
+            self._reject("backbone_stages", "ResNet-18 has stages 1-4")
+        stages = range(1, self.backbone_stages + 1)
+        distinct = len(set(self.film_stages)) == len(self.film_stages)
+        if not distinct or any(s not in stages for s in self.film_stages):
+            self._reject("film_stages", f"distinct stages within 1..{self.backbone_stages}")
         if self.backbone_weights is not None and self.backbone_width != 64:
-            _fail("backbone_weights", self.backbone_weights, f"pretrained ResNet-18 weights need backbone_width=64, not {self.backbone_width}")
+            self._reject("backbone_weights", "pretrained ResNet-18 weights need backbone_width=64")
         if self.image_tokens == "spatial_softmax" and self.token_dim % 2:
-            _fail("token_dim", self.token_dim, "spatial-softmax tokens need an even width (x, y per keypoint)")
+            self._reject("token_dim", "spatial-softmax tokens need an even width (x, y)")
         if self.goal_image and self.goal_encoder == "frozen":
             if self.backbone_weights is None:
-                _fail("goal_encoder", "frozen", "a frozen randomly initialised goal encoder is meaningless; use 'shared' or 'trainable', or set backbone_weights")
+                self._reject(
+                    "goal_encoder",
+                    "a frozen randomly initialised goal encoder is meaningless; "
+                    "use 'shared' or 'trainable', or set backbone_weights",
+                )
             if self.backbone_stages != 4:
-                _fail("goal_encoder", "frozen", "the frozen ImageNet goal encoder is the full 4-stage ResNet-18")
+                self._reject("goal_encoder", "the frozen ImageNet encoder has all 4 stages")
         if self.goal_image and self.image_tokens != "feature_map":
-            _fail("goal_image", True, "goal tokens are feature-map tokens; needs image_tokens='feature_map'")
+            self._reject("goal_image", "goal tokens need image_tokens='feature_map'")
 
     def _check_trunk(self):
         if self.trunk == "encoder_decoder":
             if self.n_encoder_layers < 1:
-                _fail("n_encoder_layers", self.n_encoder_layers, "the encoder-decoder trunk needs at least one encoder layer")
+                self._reject("n_encoder_layers", "the encoder-decoder trunk needs >= 1")
             if self.token_dim != self.d_model:
-                _fail("token_dim", self.token_dim, f"must equal d_model={self.d_model} for the encoder-decoder trunk")
+                self._reject("token_dim", f"the encoder-decoder trunk needs d_model={self.d_model}")
             if self.image_tokens != "feature_map":
-                _fail("image_tokens", self.image_tokens, "the encoder-decoder trunk attends over feature-map tokens")
+                self._reject("image_tokens", "the encoder-decoder trunk needs 'feature_map'")
         else:
             if self.n_encoder_layers != 0:
-                _fail("n_encoder_layers", self.n_encoder_layers, "the causal trunk is decoder-only; use 0")
+                self._reject("n_encoder_layers", "the causal trunk is decoder-only: 0")
             if self.use_cvae:
-                _fail("use_cvae", True, "the causal trunk (BAKU) has a deterministic head; use_cvae must be False")
+                self._reject("use_cvae", "the causal trunk (BAKU) has a deterministic head: False")
         if self.foresight:
             if not self.goal_image:
-                _fail("foresight", True, "the foresight head predicts the goal's tokens; needs goal_image=True")
+                self._reject("foresight", "the FA head predicts goal tokens: needs goal_image=True")
             if self.trunk != "encoder_decoder":
-                _fail("foresight", True, "the foresight head reads a decoder query; needs trunk='encoder_decoder'")
+                self._reject("foresight", "the FA head reads a decoder query (encoder_decoder)")
             if self.foresight_weight <= 0:
-                _fail("foresight_weight", self.foresight_weight, "must be > 0 when foresight is on")
+                self._reject("foresight_weight", "must be > 0 with foresight on")
 
     @property
     def uses_language(self) -> bool:
@@ -326,13 +339,15 @@ _PAPER_DIFFERENCES: dict[str, dict[str, Any]] = {
 }
 
 # The cpu preset: every policy at the same reduced inputs and backbone, so comparisons stay
-# fair within a 2-core budget; see the measurements recorded in the report. The cost that
-# dominates on CPU is attention over k queries and the k-token CVAE posterior (k = 450 runs
-# at a few samples/s), so k drops to 100; dropout is off because tens of minutes on CPU see
-# less than an epoch, and sampling dropout masks over k x k attention maps took a fifth of
-# the step. No ImageNet weights are assumed offline, hence a trainable shared goal encoder.
+# fair within a 2-core budget. Measured on 2 threads, batch 32, forward+backward+AdamW:
+# attention over the k decoder queries and the k-token CVAE posterior dominate, so k = 450
+# at width 256 ran at ~3-8 samples/s; k = 100 at width 128 with a quarter-width ResNet runs
+# tens of samples/s. Dropout is off: tens of minutes on CPU see less than an epoch, and its
+# masks over k x k attention maps cost a fifth of a step. No ImageNet weights are assumed
+# offline, hence a trainable goal encoder shared with the observations.
 _CPU_COMMON: dict[str, Any] = {
-    "backbone_width": 32,
+    "features": PolicyFeatures(image_size=(96, 128), chunk_size=100),
+    "backbone_width": 16,
     "backbone_weights": None,
     "goal_encoder": "shared",
     "dropout": 0.0,
@@ -342,14 +357,15 @@ _CPU_COMMON: dict[str, Any] = {
 _CPU_DIFFERENCES: dict[str, dict[str, Any]] = {
     "encoder_decoder": {
         **_CPU_COMMON,
-        "features": PolicyFeatures(image_size=(96, 128), chunk_size=100),
         "backbone_norm": "batch",
-        "token_dim": 256,
-        "d_model": 256,
-        "ffn_dim": 1024,
+        "token_dim": 128,
+        "d_model": 128,
+        "n_heads": 4,
+        "ffn_dim": 512,
         "n_encoder_layers": 2,
         "n_decoder_layers": 3,
         "n_posterior_layers": 2,
     },
+    # BAKU's trunk is already small and sees four tokens; only inputs and backbone shrink.
     "causal": {**_CPU_COMMON, "features": PolicyFeatures(image_size=(96, 128), chunk_size=10)},
 }

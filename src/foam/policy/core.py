@@ -19,7 +19,13 @@ import torch
 from torch import nn
 
 from foam.policy.config import LANGUAGE_EMBEDDING_DIM, PolicyConfig
-from foam.policy.transformer import CVAEPosterior, GPTTrunk, TransformerDecoder, TransformerEncoder, sine_position_2d
+from foam.policy.transformer import (
+    CVAEPosterior,
+    GPTTrunk,
+    TransformerDecoder,
+    TransformerEncoder,
+    sine_position_2d,
+)
 from foam.policy.vision import (
     FiLMParams,
     ImageNormalizer,
@@ -113,7 +119,9 @@ class PolicyCore(nn.Module):
 
     def _resnet(self, film_stages: tuple[int, ...]) -> ResNet18:
         c = self.config
-        return ResNet18(c.backbone_width, c.backbone_stages, c.backbone_norm, film_stages, c.film_placement)
+        return ResNet18(
+            c.backbone_width, c.backbone_stages, c.backbone_norm, film_stages, c.film_placement
+        )
 
     def _build_encoder_decoder(self):
         c = self.config
@@ -122,12 +130,14 @@ class PolicyCore(nn.Module):
             self.latent_proj = nn.Linear(c.latent_dim, c.d_model)
             self.posterior = CVAEPosterior(
                 c.n_posterior_layers, c.d_model, c.n_heads, c.ffn_dim, c.dropout, c.latent_dim,
-                c.features.state_dim, c.features.action_dim, c.features.chunk_size, c.posterior_uses_qpos,
+                c.features.state_dim, c.features.action_dim, c.features.chunk_size,
+                c.posterior_uses_qpos,
             )
         n_vector_tokens = int(c.use_cvae) + 1 + int(c.language_token)
         self.vector_token_pos = nn.Parameter(torch.randn(n_vector_tokens, c.d_model) * 0.02)
-        self.encoder = TransformerEncoder(c.n_encoder_layers, c.d_model, c.n_heads, c.ffn_dim, c.dropout)
-        self.decoder = TransformerDecoder(c.n_decoder_layers, c.d_model, c.n_heads, c.ffn_dim, c.dropout)
+        layer_sizes = (c.d_model, c.n_heads, c.ffn_dim, c.dropout)
+        self.encoder = TransformerEncoder(c.n_encoder_layers, *layer_sizes)
+        self.decoder = TransformerDecoder(c.n_decoder_layers, *layer_sizes)
         self.queries = nn.Embedding(c.features.chunk_size, c.d_model)
         self.action_head = nn.Linear(c.d_model, c.features.action_dim)
         if c.foresight:
@@ -137,11 +147,14 @@ class PolicyCore(nn.Module):
         c = self.config
         self.qpos_proj = two_layer_mlp(c.features.state_dim, c.token_dim, c.token_dim)
         self.action_token = nn.Parameter(torch.randn(1, 1, c.token_dim) * 0.02)
-        n_tokens = int(c.language_token) + len(c.features.cameras) + 2
-        self.gpt = GPTTrunk(c.n_decoder_layers, c.token_dim, c.d_model, c.n_heads, c.ffn_dim, c.dropout, n_tokens)
+        n_tokens = int(c.language_token) + len(c.features.cameras) + 2  # + qpos, action token
+        self.gpt = GPTTrunk(
+            c.n_decoder_layers, c.token_dim, c.d_model, c.n_heads, c.ffn_dim, c.dropout, n_tokens
+        )
         chunk_values = c.features.chunk_size * c.features.action_dim
         self.action_head = nn.Sequential(
-            nn.Linear(c.d_model, c.d_model), nn.ReLU(), nn.Linear(c.d_model, c.d_model), nn.ReLU(),
+            nn.Linear(c.d_model, c.d_model), nn.ReLU(),
+            nn.Linear(c.d_model, c.d_model), nn.ReLU(),
             nn.Linear(c.d_model, chunk_values),
         )
 
@@ -152,11 +165,15 @@ class PolicyCore(nn.Module):
             encoders.append(self.goal_encoder)
         found = [load_imagenet_weights(encoder, c.backbone_weights) for encoder in encoders]
         if not all(found):
-            frozen = c.goal_image and c.goal_encoder == "frozen"
-            notice_once(
-                f"ResNet-18 ImageNet weights not found at {imagenet_cache_path()}: backbones start random"
-                + (" and the frozen goal encoder stays random (offline, use goal_encoder='shared' or 'trainable')" if frozen else "")
-            )
+            message = f"ResNet-18 ImageNet weights not found at {imagenet_cache_path()}: "
+            if c.goal_image and c.goal_encoder == "frozen":
+                message += (
+                    "backbones start random and the frozen goal encoder stays random "
+                    "(offline, use goal_encoder='shared' or 'trainable')"
+                )
+            else:
+                message += "backbones start random"
+            notice_once(message)
 
     # Module API -------------------------------------------------------------------------
 
@@ -202,33 +219,45 @@ class PolicyCore(nn.Module):
         if c.trunk == "causal":
             camera_tokens = self.camera_pool(observation_maps).view(batch, n_cameras, -1)
             return self._forward_causal(camera_tokens, qpos, language)
-        return self._forward_encoder_decoder(observation_maps, goal_maps, qpos, language, actions, action_pad, goal_index)
+        return self._forward_encoder_decoder(
+            observation_maps, goal_maps, qpos, language, actions, action_pad, goal_index
+        )
 
     def _film_params(self, language: torch.Tensor) -> list[FiLMParams]:
-        params = self.film_generator(language).split([2 * ch for ch in self.film_channels], dim=-1)
+        sizes = [2 * channels for channels in self.film_channels]
+        params = self.film_generator(language).split(sizes, dim=-1)
         return [tuple(p.chunk(2, dim=-1)) for p in params]
 
     def _encode_images(
-        self, images: torch.Tensor, goal_image: torch.Tensor | None, film_params: list[FiLMParams] | None
+        self,
+        images: torch.Tensor,
+        goal_image: torch.Tensor | None,
+        film_params: list[FiLMParams] | None,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Backbone feature maps: observations (B*n_cam, C, h, w) and goal (B, C, h, w) or None."""
+        """Feature maps of the observations (B*n_cam, C, h, w) and the goal (B, C, h, w)."""
         c = self.config
         batch, n_cameras = images.shape[:2]
         pixels = self.image_normalizer(images.flatten(0, 1))
         camera_film = None
         if film_params is not None:
             # Sample b's FiLM parameters for each of its cameras (rows are sample-major).
-            camera_film = [(g.repeat_interleave(n_cameras, 0), b.repeat_interleave(n_cameras, 0)) for g, b in film_params]
+            camera_film = [
+                (gamma.repeat_interleave(n_cameras, 0), beta.repeat_interleave(n_cameras, 0))
+                for gamma, beta in film_params
+            ]
         if not c.goal_image:
             return self.obs_encoder(pixels, camera_film), None
         if goal_image is None:
-            raise ValueError(f"policy {c.policy!r} is goal-conditioned: the batch needs 'goal_image'")
+            raise ValueError(f"policy {c.policy!r} is goal-conditioned: it needs a goal_image")
         goal_pixels = self.image_normalizer(goal_image)
         if c.goal_encoder == "shared":
             # One pass for both, each goal FiLM-conditioned on its own sample's instruction.
-            both_film = None if film_params is None else [
-                (torch.cat([cam_g, g]), torch.cat([cam_b, b])) for (cam_g, cam_b), (g, b) in zip(camera_film, film_params)
-            ]
+            both_film = None
+            if film_params is not None:
+                both_film = [
+                    (torch.cat([camera_gamma, gamma]), torch.cat([camera_beta, beta]))
+                    for (camera_gamma, camera_beta), (gamma, beta) in zip(camera_film, film_params)
+                ]
             maps = self.obs_encoder(torch.cat([pixels, goal_pixels]), both_film)
             return maps[: batch * n_cameras], maps[batch * n_cameras :]
         if c.goal_encoder == "frozen":
@@ -238,7 +267,9 @@ class PolicyCore(nn.Module):
             goal_maps = self.goal_encoder(goal_pixels)
         return self.obs_encoder(pixels, camera_film), goal_maps
 
-    def _forward_encoder_decoder(self, observation_maps, goal_maps, qpos, language, actions, action_pad, goal_index) -> CoreOutput:
+    def _forward_encoder_decoder(
+        self, observation_maps, goal_maps, qpos, language, actions, action_pad, goal_index
+    ) -> CoreOutput:
         c = self.config
         batch, d = qpos.shape[0], c.d_model
         h, w = self.feature_hw
@@ -249,7 +280,7 @@ class PolicyCore(nn.Module):
         if c.use_cvae:
             if actions is not None:
                 if action_pad is None:
-                    action_pad = torch.zeros(actions.shape[:2], dtype=torch.bool, device=actions.device)
+                    action_pad = actions.new_zeros(actions.shape[:2], dtype=torch.bool)
                 mu, logvar = self.posterior(qpos, actions, action_pad)
                 z = mu + torch.randn_like(mu) * (0.5 * logvar).exp()
             else:
@@ -270,7 +301,8 @@ class PolicyCore(nn.Module):
             goal_tokens = self.input_proj(goal_maps).flatten(2).transpose(1, 2)
             tokens.append(goal_tokens)
             positions[1] = obs_pos + self.type_embed.weight[OBSERVATION_TYPE]
-            positions.append(sine_position_2d(h, w, d, obs.device) + self.type_embed.weight[GOAL_TYPE])
+            goal_pos = sine_position_2d(h, w, d, obs.device)
+            positions.append(goal_pos + self.type_embed.weight[GOAL_TYPE])
 
         memory_input = torch.cat(tokens, dim=1)
         memory_pos = torch.cat(positions, dim=0)[None].to(memory_input.dtype)
@@ -278,7 +310,12 @@ class PolicyCore(nn.Module):
         query_pos = self.queries.weight[None].to(memory.dtype)
         queries = torch.zeros_like(query_pos).expand(batch, -1, -1)
         query_features = self.decoder(queries, query_pos, memory, memory_pos)
-        output = CoreOutput(actions=self.action_head(query_features), query_features=query_features, mu=mu, logvar=logvar)
+        output = CoreOutput(
+            actions=self.action_head(query_features),
+            query_features=query_features,
+            mu=mu,
+            logvar=logvar,
+        )
 
         if c.foresight and goal_index is not None:
             # Gather the goal-aligned query first: the release projected all k queries to
@@ -291,9 +328,10 @@ class PolicyCore(nn.Module):
     def _forward_causal(self, camera_tokens, qpos, language) -> CoreOutput:
         c = self.config
         batch = qpos.shape[0]
-        tokens = [camera_tokens, self.qpos_proj(qpos)[:, None], self.action_token.expand(batch, -1, -1).to(camera_tokens.dtype)]
+        action_token = self.action_token.expand(batch, -1, -1).to(camera_tokens.dtype)
+        tokens = [camera_tokens, self.qpos_proj(qpos)[:, None], action_token]
         if c.language_token:
             tokens.insert(0, language[:, None])
         features = self.gpt(torch.cat(tokens, dim=1))[:, -1]
-        chunk = self.action_head(features).view(batch, c.features.chunk_size, c.features.action_dim)
-        return CoreOutput(actions=chunk)
+        chunk = self.action_head(features)
+        return CoreOutput(actions=chunk.view(batch, c.features.chunk_size, c.features.action_dim))

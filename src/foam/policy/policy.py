@@ -61,18 +61,22 @@ class NormalizationStats:
                 raise ValueError(f"normalisation stats {name} has non-finite values: {values}")
         for name in ("qpos_std", "action_std"):
             if any(v < 0 for v in getattr(self, name)):
-                raise ValueError(f"normalisation stats {name} has negative values: {getattr(self, name)}")
-        if len(self.qpos_mean) != len(self.qpos_std) or len(self.action_mean) != len(self.action_std):
-            raise ValueError("normalisation stats: each mean must have the length of its std")
+                raise ValueError(f"normalisation stats {name} has negative values")
+        for feature in ("qpos", "action"):
+            if len(getattr(self, f"{feature}_mean")) != len(getattr(self, f"{feature}_std")):
+                raise ValueError(f"normalisation stats: {feature} mean and std differ in length")
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Mapping[str, Sequence[float]]]) -> NormalizationStats:
         """From ``{"qpos": {"mean": [...], "std": [...]}, "action": {...}}``; other keys
         (min, max, other features, as in LeRobot's stats.json) are ignored."""
         try:
-            return cls(data["qpos"]["mean"], data["qpos"]["std"], data["action"]["mean"], data["action"]["std"])
+            qpos, action = data["qpos"], data["action"]
+            return cls(qpos["mean"], qpos["std"], action["mean"], action["std"])
         except KeyError as missing:
-            raise ValueError(f"normalisation stats need qpos and action mean and std; missing {missing}") from None
+            raise ValueError(
+                f"normalisation stats need qpos and action mean and std; missing {missing}"
+            ) from None
 
     def to_dict(self) -> dict[str, dict[str, list[float]]]:
         return {
@@ -81,10 +85,11 @@ class NormalizationStats:
         }
 
     def check_matches(self, features: PolicyFeatures) -> None:
-        if len(self.qpos_mean) != features.state_dim or len(self.action_mean) != features.action_dim:
+        sizes = (len(self.qpos_mean), len(self.action_mean))
+        if sizes != (features.state_dim, features.action_dim):
             raise CheckpointMismatchError(
-                f"normalisation stats are for qpos {len(self.qpos_mean)} / action {len(self.action_mean)} "
-                f"dimensions, the config has state_dim={features.state_dim} / action_dim={features.action_dim}"
+                f"normalisation stats are for qpos {sizes[0]} / action {sizes[1]} dimensions, the "
+                f"config has state_dim={features.state_dim} / action_dim={features.action_dim}"
             )
 
     @classmethod
@@ -103,7 +108,9 @@ class FoamPolicy(nn.Module):
         load_backbone_weights: load ``config.backbone_weights`` into fresh ResNets.
     """
 
-    def __init__(self, config: PolicyConfig, stats: NormalizationStats, load_backbone_weights: bool = True):
+    def __init__(
+        self, config: PolicyConfig, stats: NormalizationStats, load_backbone_weights: bool = True
+    ):
         super().__init__()
         stats.check_matches(config.features)
         self.config = config
@@ -160,7 +167,8 @@ class FoamPolicy(nn.Module):
             goal = output.foresight_target.float()
             if c.foresight_stop_gradient:
                 goal = goal.detach()
-            terms["foresight"] = F.huber_loss(output.foresight.float(), goal, delta=FORESIGHT_HUBER_DELTA)
+            predicted = output.foresight.float()
+            terms["foresight"] = F.huber_loss(predicted, goal, delta=FORESIGHT_HUBER_DELTA)
             loss = loss + c.foresight_weight * terms["foresight"]
         return loss, {"loss": loss.item(), **{name: value.item() for name, value in terms.items()}}
 
@@ -175,7 +183,12 @@ class FoamPolicy(nn.Module):
         c = self.config
         return [
             {"name": "main", "params": rest, "lr": c.lr, "weight_decay": c.weight_decay},
-            {"name": "backbone", "params": backbone, "lr": c.backbone_lr, "weight_decay": c.weight_decay},
+            {
+                "name": "backbone",
+                "params": backbone,
+                "lr": c.backbone_lr,
+                "weight_decay": c.weight_decay,
+            },
         ]
 
     # Inference --------------------------------------------------------------------------
@@ -217,13 +230,21 @@ class FoamPolicy(nn.Module):
                 expected["goal_index"] = (b,)
         for key, shape in expected.items():
             if key not in batch:
-                raise KeyError(f"policy {c.policy!r} needs batch[{key!r}] of shape {shape}; got keys {sorted(batch)}")
+                raise KeyError(
+                    f"policy {c.policy!r} needs batch[{key!r}] of shape {shape}; "
+                    f"got keys {sorted(batch)}"
+                )
             if tuple(batch[key].shape) != shape:
-                raise ValueError(f"batch[{key!r}] has shape {tuple(batch[key].shape)}, policy {c.policy!r} expects {shape}")
+                raise ValueError(
+                    f"batch[{key!r}] has shape {tuple(batch[key].shape)}, "
+                    f"policy {c.policy!r} expects {shape}"
+                )
         if training and c.foresight:
             index = batch["goal_index"]
             if index.min() < 0 or index.max() >= f.chunk_size:
-                raise ValueError(f"batch['goal_index'] must lie in [0, {f.chunk_size}); got {index.tolist()}")
+                raise ValueError(
+                    f"batch['goal_index'] must lie in [0, {f.chunk_size}); got {index.tolist()}"
+                )
 
     # Parameters -------------------------------------------------------------------------
 
@@ -238,18 +259,25 @@ class FoamPolicy(nn.Module):
         directory.mkdir(parents=True, exist_ok=True)
         (directory / CONFIG_FILE).write_text(self.config.to_json() + "\n")
         (directory / STATS_FILE).write_text(json.dumps(self.stats.to_dict(), indent=2) + "\n")
-        state = {key: value.detach().contiguous().cpu() for key, value in self.core.state_dict().items()}
+        state = {
+            key: value.detach().contiguous().cpu() for key, value in self.core.state_dict().items()
+        }
         save_file(state, directory / WEIGHTS_FILE, metadata={"policy": self.config.policy})
         return directory
 
     @classmethod
-    def from_pretrained(cls, directory: str | Path, device: str | torch.device = "cpu") -> FoamPolicy:
+    def from_pretrained(
+        cls, directory: str | Path, device: str | torch.device = "cpu"
+    ) -> FoamPolicy:
         """Load a folder written by ``save_pretrained``; disagreeing files raise
         CheckpointMismatchError naming what differs."""
         directory = Path(directory)
-        missing = [name for name in (CONFIG_FILE, WEIGHTS_FILE, STATS_FILE) if not (directory / name).is_file()]
+        files = (CONFIG_FILE, WEIGHTS_FILE, STATS_FILE)
+        missing = [name for name in files if not (directory / name).is_file()]
         if missing:
-            raise FileNotFoundError(f"{directory} is not a policy checkpoint: missing {', '.join(missing)}")
+            raise FileNotFoundError(
+                f"{directory} is not a policy checkpoint: missing {', '.join(missing)}"
+            )
         try:
             config = PolicyConfig.from_json((directory / CONFIG_FILE).read_text())
         except (ValueError, TypeError) as error:
@@ -264,13 +292,17 @@ class FoamPolicy(nn.Module):
         problems = _state_dict_differences(policy.core.state_dict(), state)
         if problems:
             raise CheckpointMismatchError(
-                f"{directory / WEIGHTS_FILE} does not match {CONFIG_FILE} (policy {config.policy!r}): " + "; ".join(problems)
+                f"{directory / WEIGHTS_FILE} does not match {CONFIG_FILE} "
+                f"(policy {config.policy!r}): " + "; ".join(problems)
             )
         policy.core.load_state_dict(state)
         return policy.to(device)
 
 
-def _state_dict_differences(expected: Mapping[str, torch.Tensor], found: Mapping[str, torch.Tensor], shown: int = 5) -> list[str]:
+def _state_dict_differences(
+    expected: Mapping[str, torch.Tensor], found: Mapping[str, torch.Tensor], shown: int = 5
+) -> list[str]:
+    """What keeps ``found`` from loading where ``expected`` is, at most ``shown`` per kind."""
     problems = []
     missing = sorted(set(expected) - set(found))
     unexpected = sorted(set(found) - set(expected))
@@ -279,7 +311,12 @@ def _state_dict_differences(expected: Mapping[str, torch.Tensor], found: Mapping
         for key in sorted(set(expected) & set(found))
         if found[key].shape != expected[key].shape
     ]
-    for label, items in (("missing", missing), ("unexpected", unexpected), ("shape differs (file vs config)", reshaped)):
+    kinds = (
+        ("missing", missing),
+        ("unexpected", unexpected),
+        ("shape differs (file vs config)", reshaped),
+    )
+    for label, items in kinds:
         if items:
             more = f" and {len(items) - shown} more" if len(items) > shown else ""
             problems.append(f"{len(items)} {label}: {', '.join(items[:shown])}{more}")

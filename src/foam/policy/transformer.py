@@ -13,14 +13,17 @@ from torch import nn
 def sine_position_1d(length: int, dim: int) -> torch.Tensor:
     """(length, dim) sinusoid table of "Attention is all you need" (ACT's CVAE posterior)."""
     position = torch.arange(length, dtype=torch.float32)[:, None]
-    frequency = torch.exp(torch.arange(0, dim, 2, dtype=torch.float32) * (-math.log(10000.0) / dim))
+    steps = torch.arange(0, dim, 2, dtype=torch.float32)
+    frequency = torch.exp(steps * (-math.log(10000.0) / dim))
     table = torch.zeros(length, dim)
     table[:, 0::2] = torch.sin(position * frequency)
     table[:, 1::2] = torch.cos(position * frequency[: table[:, 1::2].shape[1]])
     return table
 
 
-def sine_position_2d(height: int, width: int, dim: int, device: torch.device | None = None) -> torch.Tensor:
+def sine_position_2d(
+    height: int, width: int, dim: int, device: torch.device | None = None
+) -> torch.Tensor:
     """(height*width, dim) DETR sine codes, coordinates normalised to (0, 2*pi], row-major.
 
     The first half of the channels encodes y, the second half x, as DETR's PositionEmbeddingSine
@@ -29,8 +32,8 @@ def sine_position_2d(height: int, width: int, dim: int, device: torch.device | N
     half = dim // 2
     scale = 2 * math.pi
     eps = 1e-6
-    ys = torch.arange(1, height + 1, dtype=torch.float32, device=device) / (height + eps) * scale
-    xs = torch.arange(1, width + 1, dtype=torch.float32, device=device) / (width + eps) * scale
+    ys = torch.arange(1, height + 1, dtype=torch.float32, device=device) / (height + eps)
+    xs = torch.arange(1, width + 1, dtype=torch.float32, device=device) / (width + eps)
     dim_t = torch.arange(half, dtype=torch.float32, device=device)
     dim_t = 10000.0 ** (2 * torch.div(dim_t, 2, rounding_mode="floor") / half)
 
@@ -38,14 +41,16 @@ def sine_position_2d(height: int, width: int, dim: int, device: torch.device | N
         angles = coords[:, None] / dim_t
         return torch.stack([angles[:, 0::2].sin(), angles[:, 1::2].cos()], dim=2).flatten(1)
 
-    pos_y = encode(ys)[:, None, :].expand(height, width, half)
-    pos_x = encode(xs)[None, :, :].expand(height, width, half)
+    pos_y = encode(ys * scale)[:, None, :].expand(height, width, half)
+    pos_x = encode(xs * scale)[None, :, :].expand(height, width, half)
     return torch.cat([pos_y, pos_x], dim=-1).reshape(height * width, dim)
 
 
 class FeedForward(nn.Sequential):
-    def __init__(self, d_model: int, ffn_dim: int, dropout: float, activation: type[nn.Module] = nn.ReLU):
-        super().__init__(nn.Linear(d_model, ffn_dim), activation(), nn.Dropout(dropout), nn.Linear(ffn_dim, d_model))
+    def __init__(self, d_model: int, ffn_dim: int, dropout: float):
+        super().__init__(
+            nn.Linear(d_model, ffn_dim), nn.ReLU(), nn.Dropout(dropout), nn.Linear(ffn_dim, d_model)
+        )
 
 
 class EncoderLayer(nn.Module):
@@ -59,9 +64,13 @@ class EncoderLayer(nn.Module):
         self.norm2 = nn.LayerNorm(d_model)
         self.dropout = nn.Dropout(dropout)
 
-    def forward(self, x: torch.Tensor, pos: torch.Tensor, key_padding_mask: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, pos: torch.Tensor, key_padding_mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
         q = k = x + pos
-        attended = self.self_attn(q, k, x, key_padding_mask=key_padding_mask, need_weights=False)[0]
+        attended = self.self_attn(
+            q, k, x, key_padding_mask=key_padding_mask, need_weights=False
+        )[0]
         x = self.norm1(x + self.dropout(attended))
         return self.norm2(x + self.dropout(self.ffn(x)))
 
@@ -79,10 +88,18 @@ class DecoderLayer(nn.Module):
         self.norm3 = nn.LayerNorm(d_model)
         self.dropout = nn.Dropout(dropout)
 
-    def forward(self, x: torch.Tensor, query_pos: torch.Tensor, memory: torch.Tensor, memory_pos: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self,
+        x: torch.Tensor,
+        query_pos: torch.Tensor,
+        memory: torch.Tensor,
+        memory_pos: torch.Tensor,
+    ) -> torch.Tensor:
         q = k = x + query_pos
         x = self.norm1(x + self.dropout(self.self_attn(q, k, x, need_weights=False)[0]))
-        attended = self.cross_attn(x + query_pos, memory + memory_pos, memory, need_weights=False)[0]
+        attended = self.cross_attn(
+            x + query_pos, memory + memory_pos, memory, need_weights=False
+        )[0]
         x = self.norm2(x + self.dropout(attended))
         return self.norm3(x + self.dropout(self.ffn(x)))
 
@@ -90,9 +107,13 @@ class DecoderLayer(nn.Module):
 class TransformerEncoder(nn.Module):
     def __init__(self, n_layers: int, d_model: int, n_heads: int, ffn_dim: int, dropout: float):
         super().__init__()
-        self.layers = nn.ModuleList(EncoderLayer(d_model, n_heads, ffn_dim, dropout) for _ in range(n_layers))
+        self.layers = nn.ModuleList(
+            EncoderLayer(d_model, n_heads, ffn_dim, dropout) for _ in range(n_layers)
+        )
 
-    def forward(self, x: torch.Tensor, pos: torch.Tensor, key_padding_mask: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, pos: torch.Tensor, key_padding_mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
         for layer in self.layers:
             x = layer(x, pos, key_padding_mask)
         return x
@@ -107,10 +128,18 @@ class TransformerDecoder(nn.Module):
 
     def __init__(self, n_layers: int, d_model: int, n_heads: int, ffn_dim: int, dropout: float):
         super().__init__()
-        self.layers = nn.ModuleList(DecoderLayer(d_model, n_heads, ffn_dim, dropout) for _ in range(n_layers))
+        self.layers = nn.ModuleList(
+            DecoderLayer(d_model, n_heads, ffn_dim, dropout) for _ in range(n_layers)
+        )
         self.norm = nn.LayerNorm(d_model)
 
-    def forward(self, queries: torch.Tensor, query_pos: torch.Tensor, memory: torch.Tensor, memory_pos: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self,
+        queries: torch.Tensor,
+        query_pos: torch.Tensor,
+        memory: torch.Tensor,
+        memory_pos: torch.Tensor,
+    ) -> torch.Tensor:
         x = queries
         for layer in self.layers:
             x = layer(x, query_pos, memory, memory_pos)
@@ -118,7 +147,7 @@ class TransformerDecoder(nn.Module):
 
 
 class CVAEPosterior(nn.Module):
-    """q(z | [qpos,] a_t..a_t+k): a transformer encoder over [CLS, (qpos), actions] -> (mu, logvar).
+    """q(z | [qpos,] a_t..a_t+k): transformer encoder over [CLS, (qpos), actions] -> mu, logvar.
 
     Padded action steps are masked out of attention; CLS (and qpos) never are.
     """
@@ -143,10 +172,13 @@ class CVAEPosterior(nn.Module):
         self.encoder = TransformerEncoder(n_layers, d_model, n_heads, ffn_dim, dropout)
         self.to_latent = nn.Linear(d_model, 2 * latent_dim)
         n_prefix = 2 if uses_qpos else 1
-        self.register_buffer("pos", sine_position_1d(n_prefix + chunk_size, d_model)[None], persistent=False)
+        table = sine_position_1d(n_prefix + chunk_size, d_model)[None]
+        self.register_buffer("pos", table, persistent=False)
         nn.init.normal_(self.cls, std=0.02)
 
-    def forward(self, qpos: torch.Tensor, actions: torch.Tensor, action_pad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, qpos: torch.Tensor, actions: torch.Tensor, action_pad: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         batch = actions.shape[0]
         prefix = [self.cls.expand(batch, -1, -1)]
         if self.qpos_proj is not None:
@@ -170,7 +202,8 @@ class CausalSelfAttention(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         batch, length, width = x.shape
-        q, k, v = self.qkv(x).view(batch, length, 3, self.n_heads, width // self.n_heads).permute(2, 0, 3, 1, 4)
+        heads = self.qkv(x).view(batch, length, 3, self.n_heads, width // self.n_heads)
+        q, k, v = heads.permute(2, 0, 3, 1, 4)
         dropout = self.attn_dropout if self.training else 0.0
         y = F.scaled_dot_product_attention(q, k, v, dropout_p=dropout, is_causal=True)
         return self.resid_dropout(self.proj(y.transpose(1, 2).reshape(batch, length, width)))
@@ -185,7 +218,10 @@ class GPTBlock(nn.Module):
         self.attn = CausalSelfAttention(d_model, n_heads, dropout)
         self.norm2 = nn.LayerNorm(d_model)
         self.mlp = nn.Sequential(
-            nn.Linear(d_model, ffn_dim), nn.GELU(approximate="tanh"), nn.Linear(ffn_dim, d_model), nn.Dropout(dropout)
+            nn.Linear(d_model, ffn_dim),
+            nn.GELU(approximate="tanh"),
+            nn.Linear(ffn_dim, d_model),
+            nn.Dropout(dropout),
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -196,12 +232,23 @@ class GPTBlock(nn.Module):
 class GPTTrunk(nn.Module):
     """Token Linear -> learned positions -> causal blocks -> LayerNorm -> Linear (no bias)."""
 
-    def __init__(self, n_layers: int, token_dim: int, d_model: int, n_heads: int, ffn_dim: int, dropout: float, max_tokens: int):
+    def __init__(
+        self,
+        n_layers: int,
+        token_dim: int,
+        d_model: int,
+        n_heads: int,
+        ffn_dim: int,
+        dropout: float,
+        max_tokens: int,
+    ):
         super().__init__()
         self.token_in = nn.Linear(token_dim, d_model)
         self.pos = nn.Embedding(max_tokens, d_model)
         self.dropout = nn.Dropout(dropout)
-        self.blocks = nn.ModuleList(GPTBlock(d_model, n_heads, ffn_dim, dropout) for _ in range(n_layers))
+        self.blocks = nn.ModuleList(
+            GPTBlock(d_model, n_heads, ffn_dim, dropout) for _ in range(n_layers)
+        )
         self.norm = nn.LayerNorm(d_model)
         self.out = nn.Linear(d_model, d_model, bias=False)
 

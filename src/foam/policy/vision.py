@@ -51,7 +51,9 @@ def film(x: torch.Tensor, params: FiLMParams) -> torch.Tensor:
 class BasicBlock(nn.Module):
     """torchvision's BasicBlock with a FiLM hook either after bn2 or after the block."""
 
-    def __init__(self, in_channels: int, channels: int, stride: int, norm: str, film_placement: str):
+    def __init__(
+        self, in_channels: int, channels: int, stride: int, norm: str, film_placement: str
+    ):
         super().__init__()
         self.film_placement = film_placement
         self.conv1 = nn.Conv2d(in_channels, channels, 3, stride, 1, bias=False)
@@ -105,11 +107,12 @@ class ResNet18(nn.Module):
         for stage in range(1, stages + 1):
             channels = width * 2 ** (stage - 1)
             stride = 1 if stage == 1 else 2
-            blocks = [
-                BasicBlock(in_channels if i == 0 else channels, channels, stride if i == 0 else 1, norm, film_placement)
-                for i in range(BLOCKS_PER_STAGE)
+            first = BasicBlock(in_channels, channels, stride, norm, film_placement)
+            rest = [
+                BasicBlock(channels, channels, 1, norm, film_placement)
+                for _ in range(BLOCKS_PER_STAGE - 1)
             ]
-            self.add_module(f"layer{stage}", nn.ModuleList(blocks))
+            self.add_module(f"layer{stage}", nn.ModuleList([first, *rest]))
             in_channels = channels
         self.stages = stages
         self.out_channels = in_channels
@@ -119,7 +122,9 @@ class ResNet18(nn.Module):
     def film_channels(self) -> list[int]:
         """Channels of each FiLM-conditioned block, in forward order."""
         width = self.conv1.out_channels
-        return [width * 2 ** (stage - 1) for stage in self.film_stages for _ in range(BLOCKS_PER_STAGE)]
+        return [
+            width * 2 ** (stage - 1) for stage in self.film_stages for _ in range(BLOCKS_PER_STAGE)
+        ]
 
     def output_hw(self, image_hw: tuple[int, int]) -> tuple[int, int]:
         """Feature-map size for an input size (each stride-2 layer rounds up)."""
@@ -128,10 +133,14 @@ class ResNet18(nn.Module):
             h, w = (h + 1) // 2, (w + 1) // 2
         return h, w
 
-    def forward(self, x: torch.Tensor, film_params: Sequence[FiLMParams] | None = None) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, film_params: Sequence[FiLMParams] | None = None
+    ) -> torch.Tensor:
         """x: (N, 3, H, W) ImageNet-normalised. film_params: one (gamma, beta) per FiLM block."""
         if film_params is not None and len(film_params) != len(self.film_channels):
-            raise ValueError(f"got {len(film_params)} FiLM parameter pairs for {len(self.film_channels)} FiLM blocks")
+            raise ValueError(
+                f"got {len(film_params)} FiLM parameter pairs for {len(self.film_channels)} blocks"
+            )
         remaining = iter(film_params or ())
         x = self.maxpool(F.relu(self.bn1(self.conv1(x))))
         for stage in range(1, self.stages + 1):
