@@ -127,6 +127,17 @@ def cmd_data_export(args: argparse.Namespace) -> None:
     print(f"wrote {result.root} ({result.episodes} episodes, {result.frames} frames, {result.tasks} tasks)")
 
 
+def cmd_policy_info(args: argparse.Namespace) -> None:
+    from foam.policy import policy_info
+
+    info = policy_info(args.policy, args.preset)
+    if args.json:
+        print(json.dumps(info))
+        return
+    print(f"{info['policy']} ({info['preset']} preset): {info['trainable_params'] / 1e6:.2f} M trainable in training, "
+          f"{info['inference_params'] / 1e6:.2f} M at inference")
+
+
 def cmd_demo(args: argparse.Namespace) -> None:
     from foam.demo import run_demo
 
@@ -188,6 +199,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vcodec", default="h264", choices=["h264", "libsvtav1"])
     p.add_argument("--overwrite", action="store_true")
     p.set_defaults(func=cmd_data_export)
+
+    p = sub.add_parser("policy-info", help="build a policy without data and print its parameter counts")
+    p.add_argument("policy", help="foam, foam_no_fa, gimg_act, mt_act or baku")
+    p.add_argument("--preset", default="paper", choices=["paper", "cpu"])
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_policy_info)
 
     p = sub.add_parser("demo", help="the small end-to-end job that `make demo` runs")
     p.add_argument("--out", default="demo_out", help="folder for everything the demo writes")
