@@ -215,6 +215,13 @@ def test_write_results(results, tmp_path):
     assert sorted(p.name for p in json_path.parent.iterdir()) == ["results.json", "results.md"]
 
 
+def test_write_results_stem(results, tmp_path):
+    json_path, md_path = write_results(results, tmp_path, stem="results_snatch")
+    assert (json_path.name, md_path.name) == ("results_snatch.json", "results_snatch.md")
+    with pytest.raises(ValueError, match="plain file name"):
+        write_results(results, tmp_path, stem="sub/results")
+
+
 def test_write_results_refuses_invalid(results, tmp_path):
     results["tasks"]["pick_right_red_block"]["successes"] = 3
     with pytest.raises(ValueError, match="successes is 3"):

@@ -426,15 +426,20 @@ def plot_category_bars(results: Mapping[str, Any], path: str | os.PathLike[str])
 
 
 def write_results(
-    results: Mapping[str, Any], out_dir: str | os.PathLike[str]
+    results: Mapping[str, Any], out_dir: str | os.PathLike[str], stem: str = "results"
 ) -> tuple[Path, Path]:
-    """Validate, then write ``results.json`` and ``results.md`` atomically; return their paths."""
+    """Validate, then write ``<stem>.json`` and ``<stem>.md`` atomically; return their paths.
+
+    ``stem`` keeps runs apart that share a folder (e.g. ``results_snatch`` for a disturbed run).
+    """
     problems = validate_results(results)
     if problems:
         raise ValueError("invalid results:\n  " + "\n  ".join(problems))
+    if not stem or PurePath(stem).name != stem:
+        raise ValueError(f"stem {stem!r} must be a plain file name without a folder")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    json_path, md_path = out_dir / "results.json", out_dir / "results.md"
+    json_path, md_path = out_dir / f"{stem}.json", out_dir / f"{stem}.md"
     text = json.dumps(results, indent=2, allow_nan=False) + "\n"
     _atomic_write(json_path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
     markdown = results_markdown(results)
