@@ -6,6 +6,7 @@ compiling and cached per (scenario, options, scene); episodes only write qpos an
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -57,6 +58,9 @@ class SceneConfig:
         shadows: cast shadows; off by default because a software renderer spends most of its
             time on the shadow map (25 frames/s with, 190 without at 480×640).
         wrist_cameras: add a camera on each gripper (``left_wrist``, ``right_wrist``).
+        distractor: add a small free box (body ``distractor``) parked on the floor behind the
+            robot, out of the head camera's view, for the distractor disturbance
+            (``foam.sim.disturbance``) to drop into the workspace mid-episode.
         light_intensity: diffuse intensity of the key light.
         head: the head camera.
         robot: the robot's physical parameters.
@@ -68,6 +72,7 @@ class SceneConfig:
     floor_texture: bool = False
     shadows: bool = False
     wrist_cameras: bool = False
+    distractor: bool = False
     light_intensity: float = 0.55
     head: CameraConfig = field(default_factory=CameraConfig)
     robot: RobotParams = field(default_factory=RobotParams)
@@ -134,6 +139,20 @@ def _add_wrist_cameras(spec: mujoco.MjSpec) -> None:
                            xyaxes=[0, -1, 0, -0.5, 0, 0.866])
 
 
+# The optional distractor: a 4 cm orange cube parked behind the robot, out of the head camera's view.
+DISTRACTOR = "distractor"
+DISTRACTOR_HALF = 0.02
+DISTRACTOR_PARK = (-1.5, 1.5, DISTRACTOR_HALF)
+
+
+def _add_distractor(spec: mujoco.MjSpec) -> None:
+    body = spec.worldbody.add_body(name=DISTRACTOR, pos=list(DISTRACTOR_PARK))
+    body.add_freejoint(name=f"{DISTRACTOR}/free")
+    body.add_geom(name=DISTRACTOR, type=mujoco.mjtGeom.mjGEOM_BOX, size=[DISTRACTOR_HALF] * 3, mass=0.05,
+                  rgba=[1.0, 0.5, 0.05, 1.0], friction=[1.0, 0.01, 0.001], condim=4, contype=ENV_BIT,
+                  conaffinity=ENV_BIT | ROBOT_BIT)
+
+
 def build_spec(scenario: Scenario, options: object, scene: SceneConfig) -> mujoco.MjSpec:
     """The editable spec: shared scene + robot + the scenario's props."""
     spec = mujoco.MjSpec()
@@ -152,6 +171,13 @@ def build_spec(scenario: Scenario, options: object, scene: SceneConfig) -> mujoc
     if scene.wrist_cameras:
         _add_wrist_cameras(spec)
     scenario.build(spec, options, scene)
+    if scene.distractor:
+        # Last, so every other body keeps its ids and qpos addresses; with the extent of the
+        # scene without it (extent sets the cameras' clipping planes), so the parked box
+        # changes no pixel.
+        reference = build_spec(scenario, options, dataclasses.replace(scene, distractor=False)).compile()
+        _add_distractor(spec)
+        spec.stat.extent, spec.stat.center = reference.stat.extent, reference.stat.center
     return spec
 
 
