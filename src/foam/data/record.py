@@ -9,6 +9,7 @@ file that looks whole, and re-running the command skips the files already there.
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
@@ -187,7 +188,9 @@ def record(tasks: list[str], episodes: int, out: str | Path, seed: int = 0, imag
             for job in jobs:
                 account(record_one(job))
         else:
-            with ProcessPoolExecutor(max_workers=min(workers, os.cpu_count() or 1)) as pool:
+            # Spawned, not forked: a forked child inherits the parent's EGL context and hangs.
+            with ProcessPoolExecutor(max_workers=min(workers, os.cpu_count() or 1),
+                                     mp_context=multiprocessing.get_context("spawn")) as pool:
                 futures = [pool.submit(record_one, job) for job in jobs]
                 pending = set(futures)
                 while pending:

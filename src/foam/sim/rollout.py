@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
@@ -101,7 +102,9 @@ def expert_report(task: str, episodes: int, seed: int = 0, workers: int = 1, env
             if progress:
                 progress(len(job[1]))
     else:
-        with ProcessPoolExecutor(max_workers=min(workers, os.cpu_count() or 1)) as pool:
+        # Spawned, not forked: a forked child would inherit the parent's EGL context and hang.
+        with ProcessPoolExecutor(max_workers=min(workers, os.cpu_count() or 1),
+                                 mp_context=multiprocessing.get_context("spawn")) as pool:
             for job, batch in zip(jobs, pool.map(_episodes_worker, jobs)):
                 results += batch
                 if progress:
