@@ -32,11 +32,12 @@ SIZE = (32, 40)  # the smallest image PolicyFeatures accepts
 FAST = dict(max_steps=12, videos=0, goal=OracleGoal(steps=30))
 
 
-def tiny_checkpoint(directory, policy="foam", instructions=True):
+def tiny_checkpoint(directory, policy="foam", instructions=True, cameras=("head",)):
     """An untrained policy whose actions stay near the home posture (std 0.05 rad)."""
     torch.manual_seed(0)
+    features = PolicyFeatures(cameras=cameras, image_size=SIZE, chunk_size=8)
     config = dataclasses.replace(
-        PolicyConfig.preset(policy, "cpu"), features=PolicyFeatures(image_size=SIZE, chunk_size=8),
+        PolicyConfig.preset(policy, "cpu"), features=features,
         backbone_width=8, token_dim=32, d_model=32, n_heads=4, ffn_dim=64, n_encoder_layers=1,
         n_decoder_layers=1, latent_dim=8, n_posterior_layers=1)
     home = tuple(foam.make(TASKS[0], cameras=()).unwrapped.sim.home_action())
@@ -124,6 +125,12 @@ def test_aggregation_settings_change_the_actions(checkpoint, tmp_path, actions):
         evaluate(checkpoint, TASKS[:1], 1, tmp_path / "c", agg_range=0, **FAST)
 
 
+def test_bf16_autocast(checkpoint, tmp_path):
+    run = evaluate(checkpoint, TASKS[:1], 1, tmp_path, bf16=True, **FAST)
+    (episode,) = run.results["tasks"][TASKS[0]]["episodes"]
+    assert run.results["config"]["bf16"] is True and episode["steps"] == FAST["max_steps"]
+
+
 def test_two_workers_give_the_same_results(checkpoint, tmp_path):
     one = evaluate(checkpoint, TASKS[:1], 2, tmp_path / "one", **FAST)
     two = evaluate(checkpoint, TASKS[:1], 2, tmp_path / "two", workers=2, **FAST)
@@ -201,6 +208,15 @@ def test_goal_provider_must_fit_the_policy(checkpoint, tmp_path, monkeypatch):
     monkeypatch.setattr(OracleGoal, "goal_for", lambda *args: pytest.fail("oracle ran"))
     run = evaluate(language_only, TASKS[:1], 1, tmp_path / "out", **FAST)
     assert run.results["config"]["goal"] == {"name": "none"}
+
+
+def test_wrist_cameras_and_a_larger_render_size(tmp_path):
+    two_cameras = tiny_checkpoint(tmp_path / "wrist", cameras=("left_wrist", "head"))
+    run = evaluate(two_cameras, TASKS[:1], 1, tmp_path / "out", render_size=(64, 80), **FAST)
+    (episode,) = run.results["tasks"][TASKS[0]]["episodes"]
+    assert episode["steps"] == FAST["max_steps"] and episode["reason"].startswith("not solved")
+    assert run.results["config"]["render_size"] == [64, 80]
+    assert run.results["config"]["cameras"] == ["left_wrist", "head"]
 
 
 def test_missing_instruction_table_embeds_on_the_fly(tmp_path, monkeypatch):

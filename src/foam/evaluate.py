@@ -31,6 +31,7 @@ threads (1 by default: on a small machine processes scale better than threads).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import math
 import multiprocessing
@@ -193,6 +194,8 @@ class _Roller:
             from foam.sim.registry import get_scenario, get_task
 
             scene = get_scenario(get_task(task).scenario).scene
+            if any(camera.endswith("_wrist") for camera in self.features.cameras):
+                scene = dataclasses.replace(scene, wrist_cameras=True)
             if self.settings.disturbance is not None:
                 scene = self.settings.disturbance.scene(scene)
             self.envs[task] = FoamEnv(task, image_size=self.render_size,
