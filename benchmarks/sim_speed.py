@@ -12,9 +12,8 @@ import platform
 import statistics
 import time
 
+import foam  # first: it picks the GL backend (EGL without a display) before mujoco loads
 import mujoco
-
-import foam
 from foam.sim.rollout import run_expert_episode
 
 
