@@ -95,7 +95,8 @@ def cmd_record(args: argparse.Namespace) -> None:
 
     tasks = [t.name for t in select_tasks(args.task)]
     summary = record(tasks, args.episodes, args.out, seed=args.seed, image_size=args.size,
-                     cameras=tuple(args.cameras.split(",")), workers=args.workers, max_attempts=args.max_attempts)
+                     cameras=tuple(args.cameras.split(",")), workers=args.workers, max_attempts=args.max_attempts,
+                     codec=args.codec)
     if args.json:
         print(json.dumps(summary.to_dict()))
         return
@@ -179,6 +180,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cameras", default="head", help="comma-separated cameras (default head)")
     p.add_argument("--workers", type=int, default=1, help="parallel processes")
     p.add_argument("--max-attempts", type=int, default=10, help="expert tries per episode before failing")
+    p.add_argument("--codec", default="zstd", choices=["zstd", "gzip"],
+                   help="image compression: zstd (fast; plain h5py needs `import hdf5plugin`) or gzip (portable)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_record)
 

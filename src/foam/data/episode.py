@@ -20,6 +20,9 @@ gzip 1 69-76 MB in 2.1-2.9 s; hdf5plugin Zstd level 1 50-66 MB in 0.8-0.9 s; LZ4
 plain ``h5py`` reader needs no plugin, and rendering the episode costs ~30 s, so 3-4 s of writing
 is minor. ``codec="zstd"`` writes ~4x faster and reads ~3x faster; such files need ``import
 hdf5plugin`` before h5py can read them (this module imports it, so foam reads both).
+The recorder defaults to zstd level 3 since rendering got fast: on a recorded 480x640 episode
+with the default scene it gives 25.6 MB in 1.3 s against gzip 4's 25.9 MB in 4.9 s (loaded
+machine); ``foam record --codec gzip`` keeps files readable by a stock h5py.
 
 Writes are atomic: the file is written as ``.<name>.<pid>.tmp`` in the destination folder, fsynced
 and renamed, so a crash never leaves a file that looks like a finished episode. Such leftovers
@@ -67,7 +70,7 @@ _CORE_ATTRS = frozenset({"sim", "format_version", *_STRING_ATTRS, *_INT_ATTRS})
 
 Codec = Literal["gzip", "zstd"]
 _GZIP_LEVEL = 4
-_ZSTD_LEVEL = 1
+_ZSTD_LEVEL = 3
 
 
 class EpisodeError(ValueError):

@@ -36,6 +36,7 @@ class RecordJob:
     max_attempts: int
     max_steps: int
     options: tuple = ()
+    codec: str = "zstd"
 
 
 @dataclass
@@ -121,7 +122,7 @@ def record_one(job: RecordJob) -> RecordOutcome:
                           action=np.stack(actions), initial_state=initial_state, images=images,
                           extras={"attempt": attempt, "steps_to_success": int(result.steps_to_success)})
         job.path.parent.mkdir(parents=True, exist_ok=True)
-        write_episode(job.path, episode, overwrite=True)
+        write_episode(job.path, episode, codec=job.codec, overwrite=True)
         return RecordOutcome(task.name, job.index, job.path, seed, attempt + 1, failed)
     return RecordOutcome(task.name, job.index, None, None, job.max_attempts, failed)
 
@@ -134,10 +135,12 @@ def _is_complete(path: Path) -> bool:
 
 def record(tasks: list[str], episodes: int, out: str | Path, seed: int = 0, image_size: tuple[int, int] = (480, 640),
            cameras: tuple[str, ...] = ("head",), workers: int = 1, max_attempts: int = 10, max_steps: int = 450,
-           options: dict | None = None, progress: bool = True) -> RecordSummary:
+           options: dict | None = None, codec: str = "zstd", progress: bool = True) -> RecordSummary:
     """Record ``episodes`` successful expert episodes of each task into ``out/`` (one file each).
 
     ``options`` are scenario option overrides applied to every task (see ``foam.make``).
+    ``codec`` "zstd" (default: fast, needs ``import hdf5plugin`` to read with plain h5py) or
+    "gzip" (readable by any HDF5 build, ~3x slower to write).
 
     Raises RecordError naming the task and the expert's success rate when an episode needs
     more than ``max_attempts`` tries.
@@ -162,7 +165,7 @@ def record(tasks: list[str], episodes: int, out: str | Path, seed: int = 0, imag
             for stale in path.parent.glob(f".{path.name}.*.tmp"):
                 stale.unlink()  # left by a recorder that was killed mid-write
             jobs.append(RecordJob(task, index, seed, path, tuple(image_size), tuple(cameras), max_attempts, max_steps,
-                                  tuple(sorted((options or {}).items()))))
+                                  tuple(sorted((options or {}).items())), codec))
     attempts = {task: 0 for task in tasks}
     successes = {task: 0 for task in tasks}
     written = 0
