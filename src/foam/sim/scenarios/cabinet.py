@@ -11,7 +11,9 @@ import numpy as np
 from foam.sim.handles import Sim
 from foam.sim.props import Cabinet, yaw_quat
 from foam.sim.sampling import PoseRange
+from foam.sim.scenario import TaskSpec
 from foam.sim.scene import SceneConfig
+from foam.sim.skills import Timing
 
 DRAWERS = ("top", "middle", "bottom")
 # The cabinet stands on the floor; its scenes have no table in front of it.
@@ -22,20 +24,24 @@ CABINET_SCENE = SceneConfig(table=None)
 class CabinetOptions:
     """The cabinet, where it may stand (centre of its footprint, metres, yaw radians), and how
     the right arm's tcp faces it: turned ``approach_yaw`` and tilted at least ``min_pitch``
-    (rad) so the arm's wrist stays away from its singularity (joint 5 near zero)."""
+    (rad) so the arm's wrist stays away from its singularity (joint 5 near zero); expert timing."""
 
     cabinet: Cabinet = field(default_factory=Cabinet)
     approach_yaw: float = -0.5
     min_pitch: float = 0.3
+    timing: Timing = field(default_factory=Timing)
     placement: PoseRange = field(default_factory=lambda: PoseRange(x=(0.82, 0.88), y=(-0.36, -0.26),
                                                                     yaw=(-0.08, 0.08)))
 
 
-def build_cabinet(spec: mujoco.MjSpec, cabinet: Cabinet) -> None:
-    cabinet.build(spec.worldbody)
+def build_cabinet(spec: mujoco.MjSpec, options: CabinetOptions, scene: SceneConfig) -> None:
+    """Scenario ``build`` hook: the cabinet is the only prop."""
+    options.cabinet.build(spec.worldbody)
 
 
-def place_cabinet(sim: Sim, options: CabinetOptions, rng: np.random.Generator) -> None:
+def place_cabinet(sim: Sim, task: TaskSpec, options: CabinetOptions, scene: SceneConfig,
+                  rng: np.random.Generator) -> None:
+    """Scenario ``sample`` hook: a random cabinet pose, every drawer shut."""
     xy, yaw = options.placement.sample(rng)
     sim.set_mocap_pose(options.cabinet.name, np.array([*xy, 0.0]), yaw_quat(yaw))
     for drawer in options.cabinet.drawers:

@@ -3,9 +3,8 @@ the right arm pushes its front shut with closed fingers; success is that drawer 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
-import mujoco
 import numpy as np
 
 from foam.sim.expert import Plan
@@ -15,7 +14,7 @@ from foam.sim.scenario import Scenario, TaskSpec
 from foam.sim.scenarios.cabinet import (CABINET_SCENE, DRAWERS, CabinetOptions, build_cabinet, drawer_opening,
                                         place_cabinet, pull_direction)
 from foam.sim.scene import SceneConfig
-from foam.sim.skills import CLOSED, Timing, go_home, push, reach_pitch
+from foam.sim.skills import CLOSED, go_home, push, reach_pitch
 
 
 @dataclass(frozen=True)
@@ -29,16 +28,11 @@ class CloseDrawerOptions(CabinetOptions):
     closed_max: float = 0.015
     push_offset: float = 0.095
     overpush: float = 0.01
-    timing: Timing = field(default_factory=Timing)
-
-
-def _build(spec: mujoco.MjSpec, options: CloseDrawerOptions, scene: SceneConfig) -> None:
-    build_cabinet(spec, options.cabinet)
 
 
 def _sample(sim: Sim, task: TaskSpec, options: CloseDrawerOptions, scene: SceneConfig,
             rng: np.random.Generator) -> None:
-    place_cabinet(sim, options, rng)
+    place_cabinet(sim, task, options, scene, rng)
     sim.set_joint_value(options.cabinet.drawer_joint(task["drawer"]), uniform(rng, options.start_open))
 
 
@@ -76,6 +70,6 @@ def _plan(sim: Sim, task: TaskSpec, options: CloseDrawerOptions, scene: SceneCon
 SCENARIOS = (
     Scenario(name="close_drawer", category="cabinet", grid={"drawer": DRAWERS},
              task_name="close_{drawer}_drawer", instruction="Close the cabinet {drawer} drawer", arms="right",
-             options=CloseDrawerOptions(), scene=CABINET_SCENE, build=_build, sample=_sample, success=_success,
+             options=CloseDrawerOptions(), scene=CABINET_SCENE, build=build_cabinet, sample=_sample, success=_success,
              progress=_progress, plan=_plan),
 )

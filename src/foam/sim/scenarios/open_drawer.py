@@ -3,9 +3,8 @@ and pulls it open; success is that drawer ≥ 0.10 m out with the others ≤ 0.0
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
-import mujoco
 import numpy as np
 
 from foam.sim.expert import Plan
@@ -14,7 +13,7 @@ from foam.sim.scenario import Scenario, TaskSpec
 from foam.sim.scenarios.cabinet import (CABINET_SCENE, DRAWERS, CabinetOptions, build_cabinet, drawer_opening,
                                         gripper_touches, place_cabinet, pull_direction)
 from foam.sim.scene import SceneConfig
-from foam.sim.skills import OPEN, Timing, go_home, pull_handle, reach_pitch
+from foam.sim.skills import OPEN, go_home, pull_handle, reach_pitch
 
 
 @dataclass(frozen=True)
@@ -24,16 +23,6 @@ class OpenDrawerOptions(CabinetOptions):
     open_min: float = 0.10
     others_max: float = 0.03
     pull: float = 0.15
-    timing: Timing = field(default_factory=Timing)
-
-
-def _build(spec: mujoco.MjSpec, options: OpenDrawerOptions, scene: SceneConfig) -> None:
-    build_cabinet(spec, options.cabinet)
-
-
-def _sample(sim: Sim, task: TaskSpec, options: OpenDrawerOptions, scene: SceneConfig,
-            rng: np.random.Generator) -> None:
-    place_cabinet(sim, options, rng)
 
 
 def _success(sim: Sim, task: TaskSpec, options: OpenDrawerOptions, scene: SceneConfig) -> bool:
@@ -69,6 +58,6 @@ def _plan(sim: Sim, task: TaskSpec, options: OpenDrawerOptions, scene: SceneConf
 SCENARIOS = (
     Scenario(name="open_drawer", category="cabinet", grid={"drawer": DRAWERS},
              task_name="open_{drawer}_drawer", instruction="Open the cabinet {drawer} drawer", arms="right",
-             options=OpenDrawerOptions(), scene=CABINET_SCENE, build=_build, sample=_sample, success=_success,
+             options=OpenDrawerOptions(), scene=CABINET_SCENE, build=build_cabinet, sample=place_cabinet, success=_success,
              progress=_progress, plan=_plan),
 )
