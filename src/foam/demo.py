@@ -1,50 +1,69 @@
-"""`make demo`: the small end-to-end job on an embedded default.
+"""`make demo`: the main job on a small embedded default, end to end on a CPU.
 
-Today it shows the benchmark side of the pipeline: the scripted experts' success table over
-the implemented tasks and a video of one expert episode with its instruction and goal image.
+1. record success-filtered expert episodes of the three Open Cabinet Drawer tasks at the cpu
+   preset's image size,
+2. train FoAM (cpu preset) on them,
+3. evaluate it closed-loop with oracle goal images and temporal aggregation,
+4. print the success table (Table I layout), where the videos are, and the total time.
 """
 
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
-from foam.sim.rollout import expert_report
 
-VIDEO_TASK = "open_middle_drawer"
+@dataclass(frozen=True)
+class DemoConfig:
+    """The embedded default; ``quick`` shrinks it to a smoke test of the same path."""
 
+    tasks: tuple[str, ...] = ("open_top_drawer", "open_middle_drawer", "open_bottom_drawer")
+    episodes: int = 12
+    image_size: tuple[int, int] = (96, 128)
+    policy: str = "foam"
+    steps: int = 1500
+    batch_size: int = 16
+    trials: int = 10
+    workers: int = 2
+    videos: int = 3
 
-def record_expert_video(task: str, path: Path, seed: int = 0, size: tuple[int, int] = (240, 320)) -> Path:
-    """An mp4 of one expert episode: head camera beside the final (goal) frame, instruction below."""
-    import foam
-    from foam.sim.rollout import run_expert_episode
-    from foam.video import VideoWriter, compose_rollout_frame
-
-    env = foam.make(task, image_size=size)
-    frames, flags = [], []
-    run_expert_episode(env, seed, on_step=lambda obs, action, next_obs, info: (
-        frames.append(next_obs["images"]["head"]), flags.append(info["success"])))
-    goal = frames[-1]
-    with VideoWriter(path, fps=50) as video:
-        for step, (frame, success) in enumerate(zip(frames, flags)):
-            video.write(compose_rollout_frame(frame, goal, env.unwrapped.task.instruction, step, success))
-    env.close()
-    return path
+    @classmethod
+    def quick(cls) -> DemoConfig:
+        return cls(tasks=("open_top_drawer",), episodes=2, steps=4, batch_size=4, trials=1, videos=1)
 
 
 def run_demo(out: Path, quick: bool = False) -> None:
-    import foam
+    from foam.data.record import record
+    from foam.evaluate import evaluate
+    from foam.report import results_markdown
+    from foam.train import TrainConfig, train
 
+    config = DemoConfig.quick() if quick else DemoConfig()
     started = time.time()
     out.mkdir(parents=True, exist_ok=True)
-    episodes = 1 if quick else 3
-    tasks = [t.name for t in foam.tasks()]
-    print(f"FoAM demo: scripted experts on {len(tasks)} tasks, {episodes} episodes each (seeds 0..{episodes - 1})")
-    width = max(map(len, tasks))
-    print(f"{'task':<{width}}  category  success")
-    for task in tasks:
-        report = expert_report(task, episodes, seed=0)
-        print(f"{task:<{width}}  {foam.get_task(task).category:<8}  {report.successes}/{report.episodes}")
-    video = record_expert_video(VIDEO_TASK, out / f"expert_{VIDEO_TASK}.mp4", size=(120, 160) if quick else (240, 320))
-    print(f"wrote {video}")
-    print(f"demo finished in {time.time() - started:.0f} s")
+    data, run = out / "data", out / "run"
+
+    print(f"[1/3] recording {config.episodes} expert episodes of {len(config.tasks)} tasks "
+          f"at {config.image_size[0]}x{config.image_size[1]} into {data}")
+    summary = record(list(config.tasks), config.episodes, data, image_size=config.image_size,
+                     workers=config.workers)
+    print(f"      {summary.written} written, {summary.skipped} already there, {summary.seconds:.0f} s")
+
+    print(f"[2/3] training {config.policy} (cpu preset) for {config.steps} steps into {run}")
+    trained = train(TrainConfig(policy=config.policy, data=str(data), out=str(run), preset="cpu",
+                                steps=config.steps, batch_size=config.batch_size,
+                                resume=(run / "checkpoints").exists()))
+    print(f"      final loss {trained.train.get('loss', float('nan')):.4f}, "
+          f"{trained.samples_per_s:.0f} samples/s")
+
+    print(f"[3/3] evaluating {config.trials} trials per task (oracle goal images)")
+    evaluation = evaluate(run, list(config.tasks), config.trials, out / "eval", workers=config.workers,
+                          videos=config.videos)
+    print()
+    # The tables, without the config block that results.md carries.
+    print(results_markdown(evaluation.results).split("## Config")[0].rstrip())
+    print(f"results: {evaluation.results_json}")
+    for video in evaluation.videos:
+        print(f"video: {video}")
+    print(f"demo finished in {(time.time() - started) / 60:.1f} min")
