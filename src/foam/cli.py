@@ -139,6 +139,33 @@ def cmd_policy_info(args: argparse.Namespace) -> None:
           f"{info['inference_params'] / 1e6:.2f} M at inference")
 
 
+def cmd_train(args: argparse.Namespace) -> None:
+    from foam.train import TrainConfig, train
+
+    config = TrainConfig(policy=args.policy, data=args.data, out=args.out, preset=args.preset, steps=args.steps,
+                         batch_size=args.batch_size, lr=args.lr, log_every=args.log_every,
+                         save_every=args.save_every, seed=args.seed, num_workers=args.num_workers,
+                         mixed_precision=args.mixed_precision, resume=args.resume, wandb=args.wandb)
+    result = train(config)
+    print(json.dumps(result.to_dict()) if args.json else f"wrote {result.checkpoint}")
+
+
+def cmd_eval(args: argparse.Namespace) -> None:
+    from foam.evaluate import evaluate
+    from foam.sim.registry import select_tasks
+
+    tasks = [t.name for t in select_tasks(args.tasks)]
+    evaluation = evaluate(args.checkpoint, tasks, args.trials, args.out, goal=args.goal, agg_range=args.agg_range,
+                          agg_lambda=args.agg_lambda, query_every=args.query_every, seed=args.seed,
+                          workers=args.workers, videos=args.videos, disturbance=args.disturbance, bf16=args.bf16)
+    if args.json:
+        print(json.dumps(evaluation.results))
+        return
+    print(f"wrote {evaluation.results_json}\nwrote {evaluation.results_md}\nwrote {evaluation.plot}")
+    for video in evaluation.videos:
+        print(f"wrote {video}")
+
+
 def cmd_demo(args: argparse.Namespace) -> None:
     from foam.demo import run_demo
 
@@ -208,6 +235,41 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="paper", choices=["paper", "cpu"])
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_policy_info)
+
+    p = sub.add_parser("train", help="train a policy on recorded episodes")
+    p.add_argument("--policy", required=True, help="foam, foam_no_fa, gimg_act, mt_act or baku")
+    p.add_argument("--data", required=True, help="folder of .hdf5 episodes")
+    p.add_argument("--out", required=True, help="run folder (checkpoints, logs)")
+    p.add_argument("--preset", default="paper", choices=["paper", "cpu"])
+    p.add_argument("--steps", type=int, default=10_000, help="total optimizer steps, counting before a resume")
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--lr", type=float, default=None, help="override the preset's learning rate")
+    p.add_argument("--log-every", type=int, default=10)
+    p.add_argument("--save-every", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--num-workers", type=int, default=1, help="DataLoader worker processes")
+    p.add_argument("--mixed-precision", default="no", choices=["no", "bf16"])
+    p.add_argument("--resume", action="store_true", help="continue OUT from checkpoints/last, exactly")
+    p.add_argument("--wandb", action="store_true", help="also log to Weights & Biases (needs wandb)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("eval", help="closed-loop evaluation of a checkpoint")
+    p.add_argument("checkpoint", help="a training folder (uses checkpoints/last) or a checkpoint folder")
+    p.add_argument("--tasks", nargs="+", required=True, help="task, scenario or category names, or 'all'")
+    p.add_argument("--trials", type=int, default=50, help="rollouts per task")
+    p.add_argument("--out", required=True)
+    p.add_argument("--goal", default="oracle", choices=["oracle", "none", "generated"])
+    p.add_argument("--agg-range", type=int, default=100, help="temporal aggregation range r")
+    p.add_argument("--agg-lambda", type=float, default=0.01, help="aggregation weight exp(-lambda*i)")
+    p.add_argument("--query-every", type=int, default=1, help="query the policy every N steps")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--videos", type=int, default=4, help="episodes to write as mp4")
+    p.add_argument("--disturbance", default=None, choices=["distractor", "snatch"])
+    p.add_argument("--bf16", action="store_true", help="bf16 autocast for the policy")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("demo", help="the small end-to-end job that `make demo` runs")
     p.add_argument("--out", default="demo_out", help="folder for everything the demo writes")
