@@ -9,6 +9,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from foam.policy.attention import Dropout, MultiheadAttention
+
 
 def sine_position_1d(length: int, dim: int) -> torch.Tensor:
     """(length, dim) sinusoid table of "Attention is all you need" (ACT's CVAE posterior)."""
@@ -49,7 +51,7 @@ def sine_position_2d(
 class FeedForward(nn.Sequential):
     def __init__(self, d_model: int, ffn_dim: int, dropout: float):
         super().__init__(
-            nn.Linear(d_model, ffn_dim), nn.ReLU(), nn.Dropout(dropout), nn.Linear(ffn_dim, d_model)
+            nn.Linear(d_model, ffn_dim), nn.ReLU(), Dropout(dropout), nn.Linear(ffn_dim, d_model)
         )
 
 
@@ -58,19 +60,17 @@ class EncoderLayer(nn.Module):
 
     def __init__(self, d_model: int, n_heads: int, ffn_dim: int, dropout: float):
         super().__init__()
-        self.self_attn = nn.MultiheadAttention(d_model, n_heads, dropout=dropout, batch_first=True)
+        self.self_attn = MultiheadAttention(d_model, n_heads, dropout)
         self.ffn = FeedForward(d_model, ffn_dim, dropout)
         self.norm1 = nn.LayerNorm(d_model)
         self.norm2 = nn.LayerNorm(d_model)
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = Dropout(dropout)
 
     def forward(
         self, x: torch.Tensor, pos: torch.Tensor, key_padding_mask: torch.Tensor | None = None
     ) -> torch.Tensor:
         q = k = x + pos
-        attended = self.self_attn(
-            q, k, x, key_padding_mask=key_padding_mask, need_weights=False
-        )[0]
+        attended = self.self_attn(q, k, x, key_padding_mask=key_padding_mask)
         x = self.norm1(x + self.dropout(attended))
         return self.norm2(x + self.dropout(self.ffn(x)))
 
@@ -80,13 +80,13 @@ class DecoderLayer(nn.Module):
 
     def __init__(self, d_model: int, n_heads: int, ffn_dim: int, dropout: float):
         super().__init__()
-        self.self_attn = nn.MultiheadAttention(d_model, n_heads, dropout=dropout, batch_first=True)
-        self.cross_attn = nn.MultiheadAttention(d_model, n_heads, dropout=dropout, batch_first=True)
+        self.self_attn = MultiheadAttention(d_model, n_heads, dropout)
+        self.cross_attn = MultiheadAttention(d_model, n_heads, dropout)
         self.ffn = FeedForward(d_model, ffn_dim, dropout)
         self.norm1 = nn.LayerNorm(d_model)
         self.norm2 = nn.LayerNorm(d_model)
         self.norm3 = nn.LayerNorm(d_model)
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = Dropout(dropout)
 
     def forward(
         self,
@@ -96,10 +96,8 @@ class DecoderLayer(nn.Module):
         memory_pos: torch.Tensor,
     ) -> torch.Tensor:
         q = k = x + query_pos
-        x = self.norm1(x + self.dropout(self.self_attn(q, k, x, need_weights=False)[0]))
-        attended = self.cross_attn(
-            x + query_pos, memory + memory_pos, memory, need_weights=False
-        )[0]
+        x = self.norm1(x + self.dropout(self.self_attn(q, k, x)))
+        attended = self.cross_attn(x + query_pos, memory + memory_pos, memory)
         x = self.norm2(x + self.dropout(attended))
         return self.norm3(x + self.dropout(self.ffn(x)))
 
