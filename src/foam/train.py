@@ -1,0 +1,940 @@
+"""train(TrainConfig) -> TrainResult: policy training on accelerate, with exact resume.
+
+One code path serves a laptop CPU and ``accelerate launch -m foam train ...`` on GPUs:
+``accelerate.Accelerator`` places the model, runs DDP, bf16 autocast and gradient accumulation.
+
+The output folder (interfaces.md, "Training output folder")::
+
+    DIR/train_log.jsonl            one JSON object per logged step
+    DIR/tb/                        TensorBoard events
+    DIR/loss.png                   every loss term over the run, written at the end
+    DIR/checkpoints/<step>/        config.json, model.safetensors, stats.json (FoamPolicy),
+                                   instructions.safetensors (InstructionTable), train_config.json
+    DIR/checkpoints/<step>/training_state/
+                                   state.json (step, sampler position, data split),
+                                   optimizer.safetensors + optimizer.json, scheduler.json,
+                                   rng_state_<rank>.json (python, numpy, torch, cuda)
+    DIR/checkpoints/last           link to the newest <step> (a file naming it where links fail)
+
+Nothing is pickled. A checkpoint is written into a temporary folder and renamed, so a crash
+never leaves one that looks whole, and ``last`` moves only once its target is complete.
+
+Exact resume. ``steps`` is the run's total; ``resume=True`` continues from ``last``. Everything
+that decides the rest of the run is restored: weights, AdamW moments, scheduler, the data
+stream's position (an endless seeded permutation stream, see ``ResumableSampler``) and the RNG
+states the forward pass draws from (dropout masks, the CVAE's latent sample). So N steps in
+one go and N/2 + resume + N/2 give bit-identical weights on CPU. Validation runs under a
+forked, fixed-seed RNG, so evaluating more or less often never changes training.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import os
+import random
+import shutil
+import time
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from torch.utils.data import DataLoader, Sampler, default_collate
+
+from foam.data.dataset import EpisodeDataset, ResumableSampler, default_cache_dir, split_episodes
+from foam.data.episode import DatasetInfo, describe_episodes, episode_files, read_info
+from foam.data.stats import load_or_compute_stats
+from foam.policy.config import POLICIES, PRESETS, PolicyConfig, PolicyFeatures
+from foam.policy.language import InstructionTable
+from foam.policy.policy import (
+    CONFIG_FILE,
+    STATS_FILE,
+    WEIGHTS_FILE,
+    FoamPolicy,
+    NormalizationStats,
+)
+
+logger = logging.getLogger(__name__)
+
+TRAIN_LOG = "train_log.jsonl"
+TENSORBOARD_DIR = "tb"
+LOSS_PLOT = "loss.png"
+CHECKPOINTS_DIR = "checkpoints"
+LAST = "last"
+INSTRUCTIONS_FILE = "instructions.safetensors"
+TRAIN_CONFIG_FILE = "train_config.json"
+TRAINING_STATE_DIR = "training_state"
+STATE_FILE = "state.json"
+OPTIMIZER_TENSORS = "optimizer.safetensors"
+OPTIMIZER_FILE = "optimizer.json"
+SCHEDULER_FILE = "scheduler.json"
+MIXED_PRECISIONS = ("no", "bf16")
+SCHEDULES = ("constant", "cosine")
+# Fields that steer a run without changing what it computes: they may differ on resume.
+RUN_CONTROL_FIELDS = frozenset(
+    {"data", "out", "steps", "resume", "log_every", "save_every", "eval_every", "val_batches",
+     "num_workers", "wandb", "cpu"}
+)
+
+
+class ResumeMismatchError(ValueError):
+    """``resume=True`` with settings that differ from the run being resumed."""
+
+
+# --------------------------------------------------------------------------------------------
+# Configuration and result
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run. Field names match ``foam train``'s flags.
+
+    Attributes:
+        policy: "foam", "foam_no_fa", "gimg_act", "mt_act" or "baku".
+        data: folder of ``.hdf5`` episodes (``foam record``).
+        out: the run's output folder (layout in the module docstring).
+        preset: "paper" or "cpu" (``PolicyConfig.preset``).
+        steps: total optimizer steps of the run, counting those before a resume.
+        batch_size: samples per process per micro-batch; an optimizer step sees
+            ``batch_size * processes * gradient_accumulation_steps`` samples.
+        gradient_accumulation_steps: micro-batches per optimizer step.
+        lr: overrides the preset's learning rate (everything but the image backbone).
+        backbone_lr: overrides the preset's image-backbone learning rate.
+        schedule: "constant" (ACT, FoAM) or "cosine" decay to 0 at ``steps``. Under "cosine",
+            resuming with another ``steps`` stretches the rest of the decay.
+        warmup_steps: linear warm-up from 0 over this many steps (0 = none).
+        grad_clip_norm: clip the global gradient norm to this (None = no clipping, as ACT).
+        log_every: steps between train_log.jsonl records (averages over those steps).
+        save_every: steps between checkpoints; the last step is always saved.
+        eval_every: steps between validation losses (0 = only at the last step).
+        val_batches: validation batches per evaluation, spread evenly over the val split.
+        seed: seeds the model initialisation, the data order, the split and dropout/CVAE noise.
+        val_fraction: share of each task's episodes held out for validation.
+        num_workers: DataLoader worker processes (0 = load in the training process).
+        mixed_precision: "no" (fp32) or "bf16" autocast.
+        resume: continue the run in ``out`` from ``checkpoints/last``.
+        wandb: also log to Weights & Biases (needs ``pip install wandb``).
+        cpu: train on the CPU even where a GPU is visible.
+        policy_overrides: PolicyConfig fields to change from the preset, e.g.
+            ``{"d_model": 64, "features": {"chunk_size": 20}}``; shapes the data fixes
+            (state and action sizes) come from the episodes.
+    """
+
+    policy: str
+    data: str
+    out: str
+    preset: str = "paper"
+    steps: int = 10_000
+    batch_size: int = 8
+    gradient_accumulation_steps: int = 1
+    lr: float | None = None
+    backbone_lr: float | None = None
+    schedule: str = "constant"
+    warmup_steps: int = 0
+    grad_clip_norm: float | None = None
+    log_every: int = 10
+    save_every: int = 1000
+    eval_every: int = 500
+    val_batches: int = 8
+    seed: int = 0
+    val_fraction: float = 0.1
+    num_workers: int = 1
+    mixed_precision: str = "no"
+    resume: bool = False
+    wandb: bool = False
+    cpu: bool = False
+    policy_overrides: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self):
+        object.__setattr__(self, "data", str(self.data))
+        object.__setattr__(self, "out", str(self.out))
+        # Through JSON once, so a config built in Python equals the one read back on resume.
+        try:
+            overrides = json.loads(json.dumps(self.policy_overrides))
+        except TypeError as error:
+            raise ValueError(f"policy_overrides must be JSON-serialisable: {error}") from None
+        object.__setattr__(self, "policy_overrides", overrides)
+        choices = {"policy": POLICIES, "preset": PRESETS, "mixed_precision": MIXED_PRECISIONS,
+                   "schedule": SCHEDULES}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name}={getattr(self, name)!r} is invalid: allowed: "
+                                 f"{', '.join(allowed)}")
+        minimums = {"steps": 1, "batch_size": 1, "gradient_accumulation_steps": 1, "log_every": 1,
+                    "save_every": 1, "eval_every": 0, "val_batches": 1, "warmup_steps": 0,
+                    "num_workers": 0}
+        for name, minimum in minimums.items():
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < minimum:
+                raise ValueError(f"{name}={value!r} is invalid: need an integer >= {minimum}")
+        for name in ("lr", "backbone_lr", "grad_clip_norm"):
+            value = getattr(self, name)
+            if value is not None and not value > 0:
+                raise ValueError(f"{name}={value!r} is invalid: need a value > 0 (or None)")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction={self.val_fraction!r} is invalid: need 0 <= it < 1")
+        self._check_overrides()
+
+    def _check_overrides(self):
+        known = {f.name for f in dataclasses.fields(PolicyConfig)} - {"policy"}
+        unknown = sorted(set(self.policy_overrides) - known)
+        if unknown:
+            raise ValueError(f"policy_overrides has unknown PolicyConfig fields {unknown}; "
+                             f"known: {sorted(known)}")
+        features = self.policy_overrides.get("features", {})
+        known_features = {f.name for f in dataclasses.fields(PolicyFeatures)}
+        if not isinstance(features, dict) or set(features) - known_features:
+            raise ValueError(f"policy_overrides['features'] must be a dict of PolicyFeatures "
+                             f"fields ({sorted(known_features)}); got {features!r}")
+
+    def policy_config(self, data: DatasetInfo) -> PolicyConfig:
+        """The preset with this run's overrides and the data's state and action sizes."""
+        base = PolicyConfig.preset(self.policy, self.preset)
+        overrides = dict(self.policy_overrides)
+        features = dataclasses.replace(
+            base.features, state_dim=data.state_dim, action_dim=data.action_dim,
+            **overrides.pop("features", {}),
+        )
+        if self.lr is not None:
+            overrides["lr"] = self.lr
+        if self.backbone_lr is not None:
+            overrides["backbone_lr"] = self.backbone_lr
+        return dataclasses.replace(base, features=features, **overrides)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> TrainConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown TrainConfig fields {unknown}; known: {sorted(known)}")
+        return cls(**data)
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What one ``train`` call did; ``to_dict`` is its JSON form.
+
+    ``train`` holds the loss terms averaged over the last logged window ({"loss", "l1", ...}),
+    ``val`` the last validation terms ({"val_loss", ...}; empty without a val split).
+    ``samples_per_s`` and ``data_time_fraction`` cover the steps this call ran.
+    """
+
+    out: str
+    checkpoint: str
+    policy: str
+    preset: str
+    start_step: int
+    step: int
+    train: dict[str, float]
+    val: dict[str, float]
+    samples_per_s: float
+    data_time_fraction: float
+    seconds: float
+    trainable_params: int
+    inference_params: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def summary(self) -> str:
+        """The lines ``foam train`` prints."""
+        if self.step == self.start_step:
+            head = f"{self.out} is already at step {self.step}: nothing to train"
+        else:
+            head = (
+                f"trained {self.policy} ({self.preset}) steps {self.start_step + 1}-{self.step} "
+                f"in {self.seconds:.0f} s: {self.samples_per_s:.1f} samples/s, "
+                f"{self.data_time_fraction:.1%} of step time waiting for data"
+            )
+            if self.train:
+                head += f"; loss {self.train['loss']:.4f}"
+            if self.val:
+                head += f", val loss {self.val['val_loss']:.4f}"
+        out = Path(self.out)
+        return "\n".join([
+            head,
+            f"wrote {self.checkpoint} ({out / CHECKPOINTS_DIR / LAST})",
+            f"wrote {out / TRAIN_LOG}, {out / LOSS_PLOT}, {out / TENSORBOARD_DIR}/",
+        ])
+
+
+# --------------------------------------------------------------------------------------------
+# Building blocks shared with benchmarks/train_speed.py
+
+
+def make_optimizer(policy: FoamPolicy) -> torch.optim.AdamW:
+    """AdamW over the policy's parameter groups (backbone at its own learning rate)."""
+    # The fused kernel updates all parameters in one pass; the default per-tensor loop took
+    # 12% of a paper-preset CPU step.
+    return torch.optim.AdamW(policy.parameter_groups(), fused=True)
+
+
+def make_scheduler(optimizer: torch.optim.Optimizer, config: TrainConfig):
+    """Linear warm-up, then constant or cosine decay to zero at ``config.steps``."""
+
+    def factor(step: int) -> float:
+        if step < config.warmup_steps:
+            return (step + 1) / config.warmup_steps
+        if config.schedule == "constant":
+            return 1.0
+        decay_steps = max(config.steps - config.warmup_steps, 1)
+        progress = min((step - config.warmup_steps) / decay_steps, 1.0)
+        return 0.5 * (1.0 + math.cos(math.pi * progress))
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+
+
+class ProcessShard(Sampler[int]):
+    """This process's share of each global batch of an endless index stream.
+
+    Global batch g is the next ``batch_size * world_size`` indices of ``stream``; rank r takes
+    the r-th run of ``batch_size``. Every rank walks the same stream, so after n micro-batches
+    the stream stands at ``n * batch_size * world_size`` whatever the rank.
+    """
+
+    def __init__(self, stream: ResumableSampler, batch_size: int, world_size: int, rank: int):
+        self.stream = stream
+        self.batch_size = batch_size
+        self.world_size = world_size
+        self.rank = rank
+
+    def __iter__(self) -> Iterator[int]:
+        indices = iter(self.stream)
+        start = self.rank * self.batch_size
+        while True:
+            block = [next(indices) for _ in range(self.batch_size * self.world_size)]
+            yield from block[start : start + self.batch_size]
+
+
+# --------------------------------------------------------------------------------------------
+# Training
+
+
+def train(config: TrainConfig, instruction_table: InstructionTable | None = None) -> TrainResult:
+    """Train ``config.policy`` on ``config.data`` into ``config.out`` (see the module docstring).
+
+    ``instruction_table`` supplies precomputed instruction embeddings (default: embed the
+    episodes' instructions with MiniLM); a resumed run uses its checkpoint's table.
+
+    Raises FileExistsError when ``out`` holds a run and ``resume`` is off, FileNotFoundError
+    when there is nothing to resume or no episodes, ResumeMismatchError when the resumed run
+    was trained with other settings.
+    """
+    from accelerate import Accelerator
+
+    accelerator = Accelerator(
+        mixed_precision=config.mixed_precision,
+        gradient_accumulation_steps=config.gradient_accumulation_steps,
+        cpu=config.cpu,
+    )
+    try:
+        return _Run(config, accelerator, instruction_table).run()
+    finally:
+        _release_accelerator_state()
+
+
+def _release_accelerator_state() -> None:
+    # Accelerate keeps its settings in process-wide singletons and refuses a second Accelerator
+    # with another mixed precision; clearing them lets one process (a notebook, the tests) run
+    # several trainings. The distributed state (PartialState) is left alone.
+    from accelerate.state import AcceleratorState, GradientState
+
+    AcceleratorState._reset_state()
+    GradientState._reset_state()
+
+
+class _Run:
+    """One ``train`` call: set-up, the step loop, validation, logging and checkpoints."""
+
+    def __init__(
+        self, config: TrainConfig, accelerator, instruction_table: InstructionTable | None
+    ):
+        self.config = config
+        self.accelerator = accelerator
+        self.device = accelerator.device
+        self.out = Path(config.out)
+        self.checkpoints = self.out / CHECKPOINTS_DIR
+        self.resume_from = _check_out_dir(self.out, config.resume)
+        accelerator.wait_for_everyone()  # every rank checked before the main one writes
+        if self.resume_from is not None:
+            _check_same_run(config, self.resume_from)
+        self.instruction_table = instruction_table
+        self.log: _RunLog | None = None
+
+    # Set-up ---------------------------------------------------------------------------------
+
+    def _load_data(self) -> None:
+        config = self.config
+        files = episode_files(config.data)
+        if not files:
+            raise FileNotFoundError(
+                f"no episodes (*.hdf5) in {config.data}; record some with "
+                f"`foam record TASK --episodes N --out {config.data}`"
+            )
+        info = describe_episodes(files)
+        self.policy_config = config.policy_config(info)
+        if self.resume_from is not None:
+            _check_same_policy(self.policy_config, self.resume_from)
+        trained_size, recorded_size = self.policy_config.features.image_size, info.image_size
+        if trained_size[0] > recorded_size[0] or trained_size[1] > recorded_size[1]:
+            logger.warning("episodes are %dx%d but the policy trains at %dx%d: frames are "
+                           "upsampled", *recorded_size, *trained_size)
+        train_files, val_files = split_episodes(files, config.val_fraction, config.seed)
+        self.split = {"train": [p.name for p in train_files], "val": [p.name for p in val_files]}
+
+        if self.resume_from is not None:
+            self.instruction_table = InstructionTable.load(self.resume_from / INSTRUCTIONS_FILE)
+            stats_data = json.loads((self.resume_from / STATS_FILE).read_text())
+        elif self.instruction_table is None:
+            self.instruction_table = InstructionTable.build(read_info(p).instruction for p in files)
+        features = self.policy_config.features
+        # The main process builds the stats and the frame cache; the others then read them.
+        with self.accelerator.main_process_first():
+            if self.resume_from is None:
+                stats, _ = load_or_compute_stats(train_files, default_cache_dir(files))
+                stats_data = stats.to_dict()
+            self.stats = NormalizationStats.from_dict(stats_data)
+            options = dict(chunk_size=features.chunk_size, image_size=features.image_size,
+                           instruction_embeddings=self.instruction_table, cameras=features.cameras,
+                           task_names=info.tasks, cache_dir=default_cache_dir(files))
+            self.train_set = EpisodeDataset(train_files, **options)
+            self.val_set = EpisodeDataset(val_files, **options) if val_files else None
+
+    def _build_model(self) -> None:
+        config, accelerator = self.config, self.accelerator
+        policy = FoamPolicy(self.policy_config, self.stats,
+                            load_backbone_weights=self.resume_from is None)
+        self.params = policy.num_parameters()
+        optimizer = make_optimizer(policy)
+        self.scheduler = make_scheduler(optimizer, config)
+        # The scheduler stays unprepared: accelerate would step it once per process.
+        self.model, self.optimizer = accelerator.prepare(policy, optimizer)
+        self.policy: FoamPolicy = accelerator.unwrap_model(self.model)
+
+        self.stream = ResumableSampler(len(self.train_set), seed=config.seed)
+        self.start_step = 0
+        if self.resume_from is not None:
+            self._load_state(self.resume_from)
+        self.loader = DataLoader(
+            self.train_set,
+            batch_size=config.batch_size,
+            sampler=ProcessShard(self.stream, config.batch_size, accelerator.num_processes,
+                                 accelerator.process_index),
+            num_workers=config.num_workers,
+            pin_memory=self.device.type == "cuda",
+            # Its own generator: iter() would otherwise draw worker seeds from the global RNG,
+            # shifting every later dropout mask after a resume.
+            generator=torch.Generator().manual_seed(config.seed),
+        )
+        self.val_indices = _val_batches(self.val_set, config) if self.val_set is not None else []
+
+    def _load_state(self, checkpoint: Path) -> None:
+        state_dir = checkpoint / TRAINING_STATE_DIR
+        state = json.loads((state_dir / STATE_FILE).read_text())
+        if state["split"] != self.split:
+            raise ResumeMismatchError(
+                f"cannot resume {self.out}: the episodes in {self.config.data} split differently "
+                f"from those it was trained on; resume with the same episodes or choose another "
+                f"--out"
+            )
+        if state["world_size"] != self.accelerator.num_processes:
+            raise ResumeMismatchError(
+                f"cannot resume {self.out}: it was trained on {state['world_size']} processes, "
+                f"this run has {self.accelerator.num_processes}; the batch per step would change"
+            )
+        self.policy.core.load_state_dict(load_file(checkpoint / WEIGHTS_FILE))
+        _load_optimizer(self.optimizer, state_dir, self.device)
+        self.scheduler.load_state_dict(json.loads((state_dir / SCHEDULER_FILE).read_text()))
+        self.stream.load_state_dict(state["sampler"])
+        self.start_step = int(state["step"])
+        rank_file = state_dir / f"rng_state_{self.accelerator.process_index}.json"
+        _set_rng_state(json.loads(rank_file.read_text()), self.device)
+
+    # The loop -------------------------------------------------------------------------------
+
+    def run(self) -> TrainResult:
+        from accelerate.utils import set_seed
+
+        config, accelerator = self.config, self.accelerator
+        started = time.perf_counter()
+        set_seed(config.seed, device_specific=True)
+        self._load_data()
+        self._build_model()
+        if accelerator.is_main_process:
+            self.log = _RunLog(self.out, config, self.start_step)
+
+        window, totals = _Window(), _Window()
+        last_train: dict[str, float] = {}
+        last_val: dict[str, float] = {}
+        checkpoint = self.resume_from
+        batches = iter(self.loader)
+        progress = _progress_bar(config, self.start_step, accelerator.is_main_process)
+        try:
+            for step in range(self.start_step + 1, config.steps + 1):
+                terms, seconds, data_seconds = self._step(batches)
+                window.add(terms, seconds, data_seconds, self.samples_per_step)
+                totals.add({}, seconds, data_seconds, self.samples_per_step)
+                progress.update(1)
+                is_last = step == config.steps
+                evaluate = self.val_set is not None and (
+                    is_last or (config.eval_every > 0 and step % config.eval_every == 0)
+                )
+                if step % config.log_every == 0 or evaluate or is_last:
+                    record = self._record(step, window)
+                    last_train = {name: record[name] for name in terms}
+                    if evaluate:
+                        last_val = self._validate()
+                        record.update(last_val)
+                    if self.log is not None:
+                        self.log.write(record)
+                    progress.set_postfix(
+                        loss=f"{record['loss']:.4f}", samples_s=f"{record['samples_per_s']:.1f}",
+                        data=f"{record['data_time_fraction']:.0%}", refresh=False,
+                    )
+                    window = _Window()
+                if step % config.save_every == 0 or is_last:
+                    checkpoint = self._save(step)
+        finally:
+            progress.close()
+            del batches  # stops the DataLoader workers
+            if self.log is not None:
+                self.log.close()
+        if self.log is not None:
+            plot_losses(self.out / TRAIN_LOG, self.out / LOSS_PLOT)
+        return TrainResult(
+            out=str(self.out),
+            checkpoint=str(checkpoint),
+            policy=config.policy,
+            preset=config.preset,
+            start_step=self.start_step,
+            step=max(config.steps, self.start_step),
+            train=last_train,
+            val=last_val,
+            samples_per_s=totals.samples_per_s,
+            data_time_fraction=totals.data_time_fraction,
+            seconds=time.perf_counter() - started,
+            **self.params,
+        )
+
+    @property
+    def samples_per_step(self) -> int:
+        """Samples behind one optimizer step, over all processes and micro-batches."""
+        c = self.config
+        return c.batch_size * self.accelerator.num_processes * c.gradient_accumulation_steps
+
+    def _step(self, batches: Iterator[dict]) -> tuple[dict[str, float], float, float]:
+        """One optimizer step: its loss terms, wall time, and time spent waiting for data."""
+        accelerator, accumulation = self.accelerator, self.config.gradient_accumulation_steps
+        clip = self.config.grad_clip_norm
+        started = time.perf_counter()
+        data_seconds = 0.0
+        terms: dict[str, float] = {}
+        for _ in range(accumulation):
+            fetch_started = time.perf_counter()
+            batch = _to_device(next(batches), self.device)
+            data_seconds += time.perf_counter() - fetch_started
+            with accelerator.accumulate(self.model):
+                loss, micro_terms = self.model(batch)
+                accelerator.backward(loss)
+                if accelerator.sync_gradients and clip is not None:
+                    grad_norm = float(accelerator.clip_grad_norm_(self.model.parameters(), clip))
+                # The accelerated optimizer steps (and zeroes) only on the last micro-batch.
+                self.optimizer.step()
+                self.optimizer.zero_grad(set_to_none=True)
+            for name, value in micro_terms.items():
+                terms[name] = terms.get(name, 0.0) + value / accumulation
+        self.scheduler.step()
+        if clip is not None:
+            terms["grad_norm"] = grad_norm
+        return terms, time.perf_counter() - started, data_seconds
+
+    def _record(self, step: int, window: _Window) -> dict[str, Any]:
+        """The train_log.jsonl record for ``step``: window means, averaged over processes."""
+        names = sorted(window.sums)
+        means = torch.tensor([window.sums[n] / window.steps for n in names], device=self.device)
+        means = self.accelerator.reduce(means, "mean").tolist()
+        groups = {g["name"]: g["lr"] for g in self.optimizer.param_groups}
+        terms = dict(zip(names, means, strict=True))
+        return {
+            "step": step,
+            "loss": terms.pop("loss"),
+            **terms,
+            "epoch": round(step * self.samples_per_step / len(self.train_set), 4),
+            "lr": groups["main"],
+            "backbone_lr": groups["backbone"],
+            "samples_per_s": window.samples_per_s,
+            "data_time_fraction": window.data_time_fraction,
+            "step_time_s": window.seconds / window.steps,
+        }
+
+    def _validate(self) -> dict[str, float]:
+        """Mean loss terms over the fixed val batches, prefixed "val_"; batches split over ranks."""
+        accelerator = self.accelerator
+        # The unwrapped module: a DDP forward would sync buffers, and ranks may see unequal
+        # numbers of val batches. It keeps accelerate's autocast wrapper.
+        policy = self.policy
+        mine = self.val_indices[accelerator.process_index :: accelerator.num_processes]
+        sums: dict[str, float] = {}
+        cuda = [self.device] if self.device.type == "cuda" else []
+        policy.eval()
+        try:
+            with torch.random.fork_rng(devices=cuda), torch.no_grad():
+                torch.manual_seed(self.config.seed)
+                for indices in mine:
+                    samples = default_collate([self.val_set[i] for i in indices])
+                    batch = _to_device(samples, self.device)
+                    _, terms = policy(batch)
+                    for name, value in terms.items():
+                        sums[name] = sums.get(name, 0.0) + value * len(indices)
+        finally:
+            policy.train()
+        names = sorted(_loss_terms(self.policy_config))
+        count = sum(len(indices) for indices in mine)
+        totals = torch.tensor([*(sums.get(n, 0.0) for n in names), count], device=self.device,
+                              dtype=torch.float64)
+        totals = accelerator.reduce(totals, "sum").tolist()
+        return {f"val_{n}": totals[i] / totals[-1] for i, n in enumerate(names)}
+
+    # Checkpoints ----------------------------------------------------------------------------
+
+    def _save(self, step: int) -> Path:
+        accelerator = self.accelerator
+        name = _step_name(step)
+        final = self.checkpoints / name
+        temp = self.checkpoints / f".{name}.tmp"
+        state_dir = temp / TRAINING_STATE_DIR
+        if accelerator.is_main_process:
+            shutil.rmtree(temp, ignore_errors=True)
+            state_dir.mkdir(parents=True)
+        accelerator.wait_for_everyone()
+        rank_file = state_dir / f"rng_state_{accelerator.process_index}.json"
+        rank_file.write_text(json.dumps(_rng_state(self.device)))
+        if accelerator.is_main_process:
+            self.policy.save_pretrained(temp)
+            self.instruction_table.save(temp / INSTRUCTIONS_FILE)
+            config_text = json.dumps(self.config.to_dict(), indent=2)
+            (temp / TRAIN_CONFIG_FILE).write_text(config_text + "\n")
+            _save_optimizer(self.optimizer, state_dir)
+            (state_dir / SCHEDULER_FILE).write_text(json.dumps(self.scheduler.state_dict()) + "\n")
+            consumed = (step - self.start_step) * self.samples_per_step
+            state = {
+                "step": step,
+                "sampler": self.stream.state_dict(consumed),
+                "world_size": accelerator.num_processes,
+                "split": self.split,
+            }
+            (state_dir / STATE_FILE).write_text(json.dumps(state, indent=2) + "\n")
+        accelerator.wait_for_everyone()
+        if accelerator.is_main_process:
+            _replace_dir(temp, final)
+            _point_last(self.checkpoints, name)
+        accelerator.wait_for_everyone()
+        return final
+
+
+class _Window:
+    """Sums over a run of steps: loss terms, wall time, time spent waiting for data, samples."""
+
+    def __init__(self):
+        self.sums: dict[str, float] = {}
+        self.steps = 0
+        self.seconds = 0.0
+        self.data_seconds = 0.0
+        self.samples = 0
+
+    def add(self, terms: Mapping[str, float], seconds: float, data_seconds: float, samples: int):
+        for name, value in terms.items():
+            self.sums[name] = self.sums.get(name, 0.0) + value
+        self.steps += 1
+        self.seconds += seconds
+        self.data_seconds += data_seconds
+        self.samples += samples
+
+    @property
+    def samples_per_s(self) -> float:
+        return self.samples / self.seconds if self.seconds else 0.0
+
+    @property
+    def data_time_fraction(self) -> float:
+        return self.data_seconds / self.seconds if self.seconds else 0.0
+
+
+def _loss_terms(config: PolicyConfig) -> set[str]:
+    names = {"loss", config.action_loss}
+    if config.use_cvae:
+        names.add("kl")
+    if config.foresight:
+        names.add("foresight")
+    return names
+
+
+def _val_batches(dataset: EpisodeDataset, config: TrainConfig) -> list[list[int]]:
+    """Fixed val batches, evenly spaced over the val samples: every episode and phase counts."""
+    count = min(config.val_batches * config.batch_size, len(dataset))
+    indices = np.unique(np.linspace(0, len(dataset) - 1, count).round().astype(int)).tolist()
+    return [indices[i : i + config.batch_size] for i in range(0, len(indices), config.batch_size)]
+
+
+def _to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    return {key: value.to(device, non_blocking=True) for key, value in batch.items()}
+
+
+def _progress_bar(config: TrainConfig, start_step: int, is_main: bool):
+    from tqdm import tqdm
+
+    # Only the main process draws one, and only on a terminal (logs get train_log.jsonl).
+    return tqdm(total=config.steps, initial=start_step, desc=f"train {config.policy}",
+                unit="step", dynamic_ncols=True, disable=None if is_main else True)
+
+
+# --------------------------------------------------------------------------------------------
+# Output folder checks
+
+
+def _check_out_dir(out: Path, resume: bool) -> Path | None:
+    """The checkpoint to resume from (None for a fresh run); refuses to overwrite a run."""
+    has_run = (out / TRAIN_LOG).exists() or (out / CHECKPOINTS_DIR).exists()
+    last = _last_checkpoint(out)
+    if not resume:
+        if has_run and last is None:
+            raise FileExistsError(
+                f"{out} holds a training run without a checkpoint to resume from; delete it or "
+                f"choose another --out"
+            )
+        if has_run:
+            raise FileExistsError(
+                f"{out} already holds a training run; pass --resume to continue it, "
+                f"or choose another --out"
+            )
+        return None
+    if last is None:
+        raise FileNotFoundError(
+            f"nothing to resume in {out}: no {CHECKPOINTS_DIR}/{LAST}; drop --resume to start a run"
+        )
+    return last
+
+
+def _last_checkpoint(out: Path) -> Path | None:
+    last = out / CHECKPOINTS_DIR / LAST
+    if last.is_dir():  # the link
+        return last.resolve()
+    if last.is_file():  # where links were refused
+        return out / CHECKPOINTS_DIR / last.read_text().strip()
+    return None
+
+
+def _check_same_run(config: TrainConfig, checkpoint: Path) -> None:
+    saved = TrainConfig.from_dict(json.loads((checkpoint / TRAIN_CONFIG_FILE).read_text()))
+    differences = [
+        f"{f.name}={getattr(saved, f.name)!r} (now {getattr(config, f.name)!r})"
+        for f in dataclasses.fields(TrainConfig)
+        if f.name not in RUN_CONTROL_FIELDS and getattr(saved, f.name) != getattr(config, f.name)
+    ]
+    if differences:
+        raise ResumeMismatchError(
+            f"cannot resume {config.out}: it was trained with {', '.join(differences)}; "
+            f"resume with the same settings, or choose another --out for a new run"
+        )
+
+
+def _check_same_policy(policy_config: PolicyConfig, checkpoint: Path) -> None:
+    saved = json.loads((checkpoint / CONFIG_FILE).read_text())
+    now = policy_config.to_dict()
+    differences = [f"{k}={saved.get(k)!r} (now {now.get(k)!r})"
+                   for k in sorted(set(saved) | set(now)) if saved.get(k) != now.get(k)]
+    if differences:
+        raise ResumeMismatchError(
+            f"cannot resume {checkpoint.parent.parent}: its policy config differs: "
+            f"{', '.join(differences)}; resume with the same settings or choose another --out"
+        )
+
+
+# --------------------------------------------------------------------------------------------
+# Checkpoint files
+
+
+def _step_name(step: int) -> str:
+    return f"{step:06d}"  # LeRobot's naming: folders sort by step
+
+
+def _replace_dir(temp: Path, final: Path) -> None:
+    """Move ``temp`` to ``final``; a leftover ``final`` (a crash before ``last`` moved) goes."""
+    if final.exists():
+        stale = final.with_name(f".{final.name}.stale")
+        shutil.rmtree(stale, ignore_errors=True)
+        os.replace(final, stale)
+        os.replace(temp, final)
+        shutil.rmtree(stale)
+    else:
+        os.replace(temp, final)
+
+
+def _point_last(checkpoints: Path, name: str) -> None:
+    temp = checkpoints / f".{LAST}.tmp"
+    temp.unlink(missing_ok=True)
+    try:
+        temp.symlink_to(name, target_is_directory=True)
+    except OSError:
+        temp.write_text(name + "\n")
+    os.replace(temp, checkpoints / LAST)
+
+
+def _save_optimizer(optimizer: torch.optim.Optimizer, directory: Path) -> None:
+    """Moment tensors to safetensors, parameter groups (and any scalar state) to JSON."""
+    state = optimizer.state_dict()
+    tensors, scalars = {}, {}
+    for index, values in state["state"].items():
+        for key, value in values.items():
+            if torch.is_tensor(value):
+                tensors[f"{index}.{key}"] = value.detach().contiguous().cpu()
+            else:
+                scalars[f"{index}.{key}"] = value
+    save_file(tensors, directory / OPTIMIZER_TENSORS)
+    text = json.dumps({"param_groups": state["param_groups"], "scalars": scalars}, indent=2)
+    (directory / OPTIMIZER_FILE).write_text(text + "\n")
+
+
+def _load_optimizer(
+    optimizer: torch.optim.Optimizer, directory: Path, device: torch.device
+) -> None:
+    saved = json.loads((directory / OPTIMIZER_FILE).read_text())
+    state: dict[int, dict[str, Any]] = {}
+    flat = {**load_file(directory / OPTIMIZER_TENSORS, device=str(device)), **saved["scalars"]}
+    for name, value in flat.items():
+        index, key = name.split(".", 1)
+        state.setdefault(int(index), {})[key] = value
+    # JSON turned tuples (AdamW's betas) into lists; "params" stays a list.
+    groups = [{k: tuple(v) if isinstance(v, list) and k != "params" else v for k, v in g.items()}
+              for g in saved["param_groups"]]
+    optimizer.load_state_dict({"state": state, "param_groups": groups})
+
+
+def _rng_state(device: torch.device) -> dict[str, Any]:
+    version, internal, gauss = random.getstate()
+    kind, keys, position, has_gauss, cached = np.random.get_state()
+    state = {
+        "python": [version, list(internal), gauss],
+        "numpy": [kind, keys.tolist(), int(position), int(has_gauss), float(cached)],
+        "torch": torch.get_rng_state().tolist(),
+    }
+    if device.type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state(device).tolist()
+    return state
+
+
+def _set_rng_state(state: Mapping[str, Any], device: torch.device) -> None:
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+    kind, keys, position, has_gauss, cached = state["numpy"]
+    np.random.set_state((kind, np.array(keys, dtype=np.uint32), position, has_gauss, cached))
+    torch.set_rng_state(torch.tensor(state["torch"], dtype=torch.uint8))
+    if device.type == "cuda" and "cuda" in state:
+        torch.cuda.set_rng_state(torch.tensor(state["cuda"], dtype=torch.uint8), device)
+
+
+# --------------------------------------------------------------------------------------------
+# Logs and plots
+
+
+class _RunLog:
+    """train_log.jsonl, TensorBoard and (optionally) W&B; the main process only."""
+
+    def __init__(self, out: Path, config: TrainConfig, start_step: int):
+        from torch.utils.tensorboard import SummaryWriter
+
+        out.mkdir(parents=True, exist_ok=True)
+        self.path = out / TRAIN_LOG
+        if start_step:
+            _truncate_log(self.path, start_step)
+        self.file = self.path.open("a")
+        # purge_step drops events a crashed run logged after the checkpoint resumed from.
+        self.tensorboard = SummaryWriter(str(out / TENSORBOARD_DIR),
+                                         purge_step=start_step + 1 if start_step else None)
+        self.wandb = None
+        if config.wandb:
+            try:
+                import wandb
+            except ImportError as error:
+                raise ImportError("--wandb needs Weights & Biases: pip install wandb") from error
+            self.wandb = wandb.init(project="foam", name=out.name, dir=str(out),
+                                    config=config.to_dict())
+
+    def write(self, record: Mapping[str, Any]) -> None:
+        self.file.write(json.dumps(record) + "\n")
+        self.file.flush()
+        step = record["step"]
+        for key, value in record.items():
+            if key in ("step", "epoch"):
+                continue
+            if key.startswith("val_"):
+                tag = f"val/{key[4:]}"
+            elif key in ("lr", "backbone_lr", "samples_per_s", "data_time_fraction", "step_time_s"):
+                tag = f"perf/{key}"
+            else:
+                tag = f"train/{key}"
+            self.tensorboard.add_scalar(tag, value, step)
+        if self.wandb is not None:
+            self.wandb.log(dict(record), step=step)
+
+    def close(self) -> None:
+        self.file.close()
+        self.tensorboard.close()
+        if self.wandb is not None:
+            self.wandb.finish()
+
+
+def _truncate_log(path: Path, step: int) -> None:
+    """Drop records after ``step``: a crashed run may have logged past its last checkpoint."""
+    if not path.exists():
+        return
+    kept = [line for line in path.read_text().splitlines()
+            if line.strip() and json.loads(line)["step"] <= step]
+    temp = path.with_name(f".{path.name}.tmp")
+    temp.write_text("".join(line + "\n" for line in kept))
+    os.replace(temp, path)
+
+
+def read_log(path: str | Path) -> list[dict[str, Any]]:
+    """The records of a train_log.jsonl."""
+    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+
+
+def plot_losses(log_path: str | Path, png_path: str | Path) -> Path:
+    """One panel per loss term (train line, val markers) from a train_log.jsonl, as a PNG."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    records = read_log(log_path)
+    perf = {"step", "epoch", "lr", "backbone_lr", "samples_per_s", "data_time_fraction",
+            "step_time_s", "grad_norm"}
+    terms = ["loss"] + sorted({k for r in records for k in r
+                               if k not in perf and not k.startswith("val_") and k != "loss"})
+    figure = Figure(figsize=(4 * len(terms), 3.2), layout="constrained")
+    FigureCanvasAgg(figure)
+    for axes, term in zip(figure.subplots(1, len(terms), squeeze=False)[0], terms, strict=True):
+        for prefix, style in (("", {"linewidth": 1}), ("val_", {"marker": "o", "markersize": 3})):
+            points = [(r["step"], r[prefix + term]) for r in records if prefix + term in r]
+            if points:
+                axes.plot(*zip(*points), label="val" if prefix else "train", **style)
+        values = [r[p + term] for r in records for p in ("", "val_") if p + term in r]
+        if values and min(values) > 0:
+            axes.set_yscale("log")
+        axes.set_title(term)
+        axes.set_xlabel("step")
+        axes.grid(alpha=0.3)
+        axes.legend()
+    png_path = Path(png_path)
+    temp = png_path.with_name(f".{png_path.name}.tmp.png")
+    figure.savefig(temp, dpi=100)
+    os.replace(temp, png_path)
+    return png_path
+

@@ -1,0 +1,262 @@
+"""train(): every policy learns, exact resume, the output folder, and the refusals."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from foam.data.episode import write_episode
+from foam.data.synthetic import synthetic_episode
+from foam.policy.config import POLICIES, PolicyConfig
+from foam.policy.language import InstructionTable
+from foam.policy.policy import FoamPolicy
+from foam.train import ResumeMismatchError, TrainConfig, plot_losses, read_log, train
+
+torch.set_num_threads(1)
+
+TASKS = ("pick_left_red_block", "open_top_drawer")
+EPISODES_PER_TASK = 3
+EPISODE_LENGTH = 12
+
+
+def tiny_overrides(policy: str) -> dict:
+    """A few-thousand-parameter version of each policy (paper preset otherwise, dropout kept)."""
+    causal = PolicyConfig.preset(policy).trunk == "causal"
+    return {
+        "features": {"image_size": [32, 40], "chunk_size": 4 if causal else 8},
+        "backbone_width": 8,
+        "backbone_norm": "group" if causal else "batch",
+        "backbone_weights": None,
+        "goal_encoder": "shared",
+        "token_dim": 32,
+        "d_model": 32,
+        "n_heads": 4,
+        "ffn_dim": 64,
+        "n_encoder_layers": 0 if causal else 1,
+        "n_decoder_layers": 2,
+        "latent_dim": 8,
+        "n_posterior_layers": 1,
+        "lr": 3e-3,
+        "backbone_lr": 3e-3,
+    }
+
+
+def fake_table() -> InstructionTable:
+    """Stands in for MiniLM embeddings: one fixed unit vector per instruction."""
+    rng = np.random.default_rng(0)
+    vectors = rng.normal(size=(len(TASKS), 384)).astype(np.float32)
+    vectors /= np.linalg.norm(vectors, axis=1, keepdims=True)
+    return InstructionTable({task.replace("_", " "): v for task, v in zip(TASKS, vectors)})
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("episodes")
+    rng = np.random.default_rng(0)
+    for task in TASKS:
+        for index in range(EPISODES_PER_TASK):
+            episode = synthetic_episode(
+                rng, length=EPISODE_LENGTH, image_size=(48, 64), task=task,
+                instruction=task.replace("_", " "), seed=index,
+            )
+            write_episode(folder / f"{task}_ep{index:05d}.hdf5", episode)
+    return folder
+
+
+def run(data_dir: Path, out: Path, policy: str = "foam", **changes):
+    options = dict(
+        policy=policy, data=data_dir, out=out, steps=8, batch_size=4, log_every=2,
+        save_every=4, eval_every=4, val_fraction=0.34, num_workers=0,
+        policy_overrides=tiny_overrides(policy),
+    )
+    return train(TrainConfig(**{**options, **changes}), instruction_table=fake_table())
+
+
+def weights(out: Path) -> dict[str, torch.Tensor]:
+    return load_file(out / "checkpoints" / "last" / "model.safetensors")
+
+
+@pytest.fixture(scope="module")
+def foam_run(data_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("foam_run") / "run"
+    return out, run(data_dir, out)
+
+
+@pytest.mark.parametrize("policy", POLICIES)
+def test_every_policy_trains_and_its_loss_falls(data_dir, tmp_path, policy):
+    # BAKU's deterministic head sits at the mean action (MSE ~1) for its first ~60 steps here;
+    # the CVAE policies start with a large KL that falls at once.
+    steps = 120 if policy == "baku" else 40
+    result = run(data_dir, tmp_path / policy, policy, steps=steps, log_every=steps // 8,
+                 eval_every=0, save_every=steps)
+    losses = [record["loss"] for record in read_log(tmp_path / policy / "train_log.jsonl")]
+    assert len(losses) == 8
+    assert min(losses[-2:]) < 0.8 * losses[0]
+    assert result.step == steps and result.start_step == 0
+    assert set(result.train) >= {"loss", PolicyConfig.preset(policy).action_loss}
+    assert set(result.val) >= {"val_loss"}
+    json.dumps(result.to_dict())
+
+
+def test_n_steps_straight_equal_half_then_resume_to_the_last_bit(data_dir, tmp_path):
+    # FoAM keeps the paper's dropout and samples the CVAE latent: both must be restored.
+    straight = tmp_path / "straight"
+    run(data_dir, straight, eval_every=0)
+    split = tmp_path / "split"
+    # Other workers (read-ahead must not skip samples) and evaluations (must not move the RNG).
+    run(data_dir, split, steps=4, num_workers=1, eval_every=2)
+    resumed = run(data_dir, split, steps=8, resume=True, num_workers=1, eval_every=2)
+    assert resumed.start_step == 4 and resumed.step == 8
+    expected, found = weights(straight), weights(split)
+    assert expected.keys() == found.keys()
+    assert all(torch.equal(expected[key], found[key]) for key in expected)
+    train_losses = [(r["step"], r["loss"]) for r in read_log(straight / "train_log.jsonl")]
+    split_losses = [(r["step"], r["loss"]) for r in read_log(split / "train_log.jsonl")]
+    assert split_losses == train_losses
+
+
+def test_train_log_has_the_documented_fields(foam_run):
+    out, _ = foam_run
+    records = read_log(out / "train_log.jsonl")
+    assert [r["step"] for r in records] == [2, 4, 6, 8]
+    for record in records:
+        assert {"step", "loss", "l1", "kl", "foresight", "samples_per_s",
+                "data_time_fraction", "lr", "backbone_lr"} <= set(record)
+        assert record["samples_per_s"] > 0 and 0 <= record["data_time_fraction"] < 1
+    assert {"val_loss", "val_l1", "val_kl", "val_foresight"} <= set(records[1])
+    assert "val_loss" not in records[0]
+
+
+def test_output_folder_layout(foam_run):
+    out, result = foam_run
+    checkpoints = out / "checkpoints"
+    assert sorted(p.name for p in checkpoints.iterdir()) == ["000004", "000008", "last"]
+    assert (checkpoints / "last").resolve() == (checkpoints / "000008").resolve()
+    assert Path(result.checkpoint) == checkpoints / "000008"
+    step = checkpoints / "000008"
+    for name in ("config.json", "model.safetensors", "stats.json", "instructions.safetensors",
+                 "train_config.json"):
+        assert (step / name).is_file(), name
+    state = step / "training_state"
+    for name in ("state.json", "optimizer.safetensors", "optimizer.json", "scheduler.json",
+                 "rng_state_0.json"):
+        assert (state / name).is_file(), name
+    assert json.loads((state / "state.json").read_text())["step"] == 8
+    assert (out / "loss.png").stat().st_size > 0
+    assert any((out / "tb").iterdir())
+    assert not list(checkpoints.glob(".*")), "temporary folders left behind"
+
+
+def test_checkpoint_round_trips_through_from_pretrained(foam_run, data_dir):
+    out, _ = foam_run
+    policy = FoamPolicy.from_pretrained(out / "checkpoints" / "last")
+    stored = weights(out)
+    assert all(torch.equal(value, stored[key]) for key, value in policy.core.state_dict().items())
+    saved = json.loads((out / "checkpoints" / "last" / "train_config.json").read_text())
+    config = TrainConfig.from_dict(saved)
+    assert config.policy == "foam" and config.steps == 8
+    table = InstructionTable.load(out / "checkpoints" / "last" / "instructions.safetensors")
+    assert table.instructions == sorted(task.replace("_", " ") for task in TASKS)
+    features = policy.config.features
+    batch = {
+        "images": torch.rand(2, 1, 3, *features.image_size),
+        "qpos": torch.zeros(2, 14),
+        "goal_image": torch.rand(2, 3, *features.image_size),
+        "instruction_embedding": torch.from_numpy(table.stack(table.instructions)),
+    }
+    chunk = policy.predict_chunk(batch)
+    assert chunk.shape == (2, features.chunk_size, 14) and torch.isfinite(chunk).all()
+    assert torch.equal(chunk, policy.predict_chunk(batch))
+
+
+def test_refuses_to_overwrite_a_run_without_resume(foam_run, data_dir, tmp_path):
+    out, _ = foam_run
+    with pytest.raises(FileExistsError, match="--resume"):
+        run(data_dir, out)
+    with pytest.raises(FileNotFoundError, match="drop --resume"):
+        run(data_dir, tmp_path / "empty", resume=True)
+
+
+@pytest.mark.parametrize(
+    ("changes", "named"),
+    [
+        ({"policy": "mt_act", "policy_overrides": tiny_overrides("mt_act")}, "policy='foam'"),
+        ({"batch_size": 2}, "batch_size=4"),
+        ({"policy_overrides": {**tiny_overrides("foam"), "d_model": 64, "token_dim": 64}},
+         "policy_overrides"),
+    ],
+)
+def test_resuming_with_other_settings_fails_clearly(foam_run, data_dir, changes, named):
+    out, _ = foam_run
+    with pytest.raises(ResumeMismatchError, match=named):
+        run(data_dir, out, steps=10, resume=True, **changes)
+
+
+def test_resume_at_the_last_step_trains_nothing(foam_run, data_dir):
+    out, _ = foam_run
+    before = weights(out)
+    result = run(data_dir, out, resume=True)
+    assert result.start_step == result.step == 8
+    assert "nothing to train" in result.summary()
+    assert all(torch.equal(value, weights(out)[key]) for key, value in before.items())
+
+
+def test_last_is_a_file_where_links_fail(data_dir, tmp_path, monkeypatch):
+    def refuse(self, target, target_is_directory=False):
+        raise OSError("links not supported")
+
+    monkeypatch.setattr(Path, "symlink_to", refuse)
+    out = tmp_path / "run"
+    run(data_dir, out, steps=2, save_every=2)
+    last = out / "checkpoints" / "last"
+    assert last.is_file() and not last.is_symlink() and last.read_text().strip() == "000002"
+    result = run(data_dir, out, steps=3, save_every=2, resume=True)
+    assert result.start_step == 2 and last.read_text().strip() == "000003"
+
+
+def test_bf16_and_gradient_accumulation(data_dir, tmp_path):
+    result = run(data_dir, tmp_path / "bf16", steps=3, mixed_precision="bf16",
+                 gradient_accumulation_steps=2)
+    assert all(np.isfinite(v) for v in result.train.values())
+    state = json.loads((Path(result.checkpoint) / "training_state" / "state.json").read_text())
+    dataset_size = 4 * EPISODE_LENGTH  # two train episodes per task
+    assert state["sampler"]["epoch"] * dataset_size + state["sampler"]["position"] == 3 * 2 * 4
+    # The accelerate state was released: a later fp32 run in this process still works.
+    run(data_dir, tmp_path / "fp32", steps=1)
+
+
+def test_plot_covers_every_loss_term(foam_run, tmp_path):
+    out, _ = foam_run
+    png = plot_losses(out / "train_log.jsonl", tmp_path / "loss.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize(
+    ("changes", "named"),
+    [
+        ({"policy": "act"}, "policy"),
+        ({"steps": 0}, "steps"),
+        ({"mixed_precision": "fp16"}, "mixed_precision"),
+        ({"val_fraction": 1.0}, "val_fraction"),
+        ({"lr": 0.0}, "lr"),
+        ({"policy_overrides": {"widht": 3}}, "widht"),
+        ({"policy_overrides": {"features": {"size": 3}}}, "features"),
+    ],
+)
+def test_config_rejects_bad_values_by_name(changes, named):
+    with pytest.raises(ValueError, match=named):
+        TrainConfig(**{"policy": "foam", "data": "d", "out": "o", **changes})
+
+
+def test_config_json_round_trip():
+    config = TrainConfig(policy="baku", data=Path("d"), out=Path("o"), preset="cpu",
+                         policy_overrides={"features": {"image_size": (64, 80)}})
+    back = TrainConfig.from_dict(json.loads(json.dumps(config.to_dict())))
+    assert back == config and back.data == "d"
+    with pytest.raises(ValueError, match="unknown TrainConfig fields"):
+        TrainConfig.from_dict({**config.to_dict(), "epochs": 3})
