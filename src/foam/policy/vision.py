@@ -17,7 +17,6 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 from torch import nn
-from torchvision.ops.misc import FrozenBatchNorm2d
 
 logger = logging.getLogger(__name__)
 
@@ -27,8 +26,37 @@ BLOCKS_PER_STAGE = 2  # ResNet-18
 IMAGENET_WIDTH = 64  # the only base width ImageNet weights exist for
 # How many channels share one group when the norm is "group" (LIBERO/BAKU: channels // 16).
 CHANNELS_PER_GROUP = 16
+# torchvision's ResNet18_Weights.IMAGENET1K_V1 file in the torch hub cache.
+IMAGENET_FILE = "resnet18-f37072fd.pth"
 
 FiLMParams = tuple[torch.Tensor, torch.Tensor]  # (gamma, beta), each (N, C)
+
+
+class FrozenBatchNorm2d(nn.Module):
+    """BatchNorm2d with fixed statistics and affine parameters; torchvision's buffer names.
+
+    Unlike torchvision's, the folded scale and shift take the input's dtype, so bf16 feature
+    maps stay bf16 under autocast instead of being promoted to float32 after every conv. Kept
+    here rather than imported: importing torchvision for it cost 160 MB of every process.
+    """
+
+    def __init__(self, channels: int, eps: float = 1e-5):
+        super().__init__()
+        self.eps = eps
+        self.register_buffer("weight", torch.ones(channels))
+        self.register_buffer("bias", torch.zeros(channels))
+        self.register_buffer("running_mean", torch.zeros(channels))
+        self.register_buffer("running_var", torch.ones(channels))
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # BatchNorm2d state dicts (ImageNet weights) carry a counter this module has no use for.
+        state_dict.pop(prefix + "num_batches_tracked", None)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        scale = self.weight * (self.running_var + self.eps).rsqrt()
+        shift = self.bias - self.running_mean * scale
+        return x * scale.to(x.dtype)[:, None, None] + shift.to(x.dtype)[:, None, None]
 
 
 def make_norm(kind: str, channels: int) -> nn.Module:
@@ -192,9 +220,7 @@ def notice_once(message: str) -> None:
 
 
 def imagenet_cache_path() -> Path:
-    from torchvision.models import ResNet18_Weights
-
-    return Path(torch.hub.get_dir()) / "checkpoints" / Path(ResNet18_Weights.IMAGENET1K_V1.url).name
+    return Path(torch.hub.get_dir()) / "checkpoints" / IMAGENET_FILE
 
 
 @functools.cache
