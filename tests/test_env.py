@@ -114,3 +114,14 @@ def test_egl_is_chosen_without_a_display(monkeypatch):
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     ensure_gl_backend()
     assert os.environ["MUJOCO_GL"] == "egl"
+
+
+def test_torch_compile_stack_loads_after_rendering():
+    """Mesa's llvmpipe and triton each carry an LLVM; triton loaded second used to segfault."""
+    import subprocess
+    import sys
+
+    code = ("import foam; env = foam.make('open_top_drawer', image_size=(24, 32)); env.reset(seed=0); "
+            "import torch._dynamo; print('ok')")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0 and run.stdout.strip() == "ok", run.stderr[-500:]

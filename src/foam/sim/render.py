@@ -13,12 +13,33 @@ def ensure_gl_backend() -> None:
         os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 
+_LLVM_ORDER_SETTLED = False
+
+
+def _load_triton_before_mesa() -> None:
+    """Import triton (if installed) before the first GL context exists.
+
+    Mesa's llvmpipe and triton each bring their own LLVM; importing triton after llvmpipe has
+    loaded segfaults the process (seen here: render a frame, then torch's optimizer imports
+    torch._dynamo → triton). The other order is safe and costs ~0.25 s once per process.
+    """
+    global _LLVM_ORDER_SETTLED
+    if _LLVM_ORDER_SETTLED:
+        return
+    _LLVM_ORDER_SETTLED = True
+    import importlib.util
+
+    if importlib.util.find_spec("triton") is not None:
+        import triton  # noqa: F401
+
+
 class CameraRenderer:
     """One mujoco.Renderer per image size, reused for every camera and frame."""
 
     def __init__(self, model, height: int, width: int):
         import mujoco
 
+        _load_triton_before_mesa()
         # The offscreen buffer must hold the image; growing it on the shared model is harmless.
         model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
         model.vis.global_.offheight = max(model.vis.global_.offheight, height)
