@@ -116,6 +116,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--policy", default="foam")
     parser.add_argument("--presets", default="cpu,paper")
+    parser.add_argument("--precisions", default="fp32,bf16")
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--profile-passes", type=int, default=5)
@@ -134,7 +135,8 @@ def main() -> None:
         result[f"{preset}_chunk_size"] = f.chunk_size
         result[f"{preset}_inference_params"] = model.num_parameters()["inference_params"]
         result[f"{preset}_target_ms"] = TARGET_MS.get(preset)
-        for precision, bf16 in (("fp32", False), ("bf16", True)):
+        for precision in args.precisions.split(","):
+            bf16 = precision == "bf16"
             times = control_step_ms(model, bf16, args.steps, args.warmup)
             result[f"{preset}_{precision}_ms"] = round(statistics.median(times), 2)
             result[f"{preset}_{precision}_parts_ms"] = part_ms(model, bf16, args.profile_passes)

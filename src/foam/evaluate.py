@@ -25,7 +25,8 @@ emitting NaN, say), is recorded as a failure with its reason, and the evaluation
 
 Parallelism. ``workers`` processes (started with spawn, so no worker inherits the parent's
 torch threads or GL context), each loading the policy once and running ``threads`` torch
-threads (1 by default: on a small machine processes scale better than threads).
+threads and as many software-rasterizer threads (1 by default: on a small machine processes
+scale better than threads).
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ import dataclasses
 import logging
 import math
 import multiprocessing
+import os
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -324,6 +326,11 @@ _WORKER: _Roller | None = None
 
 
 def _init_worker(settings: _Settings) -> None:
+    # Mesa's software rasterizer (llvmpipe) starts one thread per core in every process; with
+    # one worker per core those oversubscribe the machine and halve throughput (measured:
+    # 2 workers at 96x128, 8.3 rollouts/min with them, 17.0 with one thread each). Set before
+    # the worker's first GL context; an explicit LP_NUM_THREADS wins.
+    os.environ.setdefault("LP_NUM_THREADS", str(settings.threads))
     import torch
 
     global _WORKER
