@@ -10,6 +10,7 @@ from foam.policy.attention import (
     _keep_mask,
     attention,
     dropout,
+    relu_dropout,
 )
 
 torch.set_num_threads(1)
@@ -88,3 +89,18 @@ def test_dropout_rate_scale_and_gradient():
     assert module(x) is x
     with pytest.raises(ValueError, match="dropout"):
         Dropout(1.0)
+
+
+def test_relu_dropout_is_dropout_of_relu_and_stores_only_its_output():
+    x = torch.randn(300, 400, requires_grad=True)
+    torch.manual_seed(5)
+    found = relu_dropout(x, 0.2, training=True)
+    torch.manual_seed(5)
+    expected = dropout(torch.relu(x), 0.2, training=True)
+    assert torch.equal(found, expected)
+    found.backward(torch.ones_like(found))
+    x2 = x.detach().clone().requires_grad_(True)
+    torch.manual_seed(5)
+    dropout(torch.relu(x2), 0.2, training=True).backward(torch.ones_like(found))
+    assert torch.equal(x.grad, x2.grad)
+    assert torch.equal(relu_dropout(x, 0.2, training=False), torch.relu(x))

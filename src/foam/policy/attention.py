@@ -7,7 +7,8 @@ backward pass. At the paper preset (603 encoder tokens, 450 decoder queries, bat
 about a fifth of a training step and 1.4 GiB of its memory. On CPU, therefore:
 
 - a dropout mask is drawn as 32 random bits per element from a generator seeded by one draw
-  from torch's global RNG, and regenerated from that seed in backward instead of stored;
+  from torch's global RNG, and regenerated from that seed in backward instead of stored
+  (the feed-forward ReLU and its dropout are one step that stores only its output);
 - attention with dropout saves only its inputs and each row's log-sum-exp, and recomputes the
   probabilities in backward (FlashAttention's recomputation): O(L) memory per head, not O(L*S).
 
@@ -68,6 +69,33 @@ def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
     if x.device.type != "cpu":
         return F.dropout(x, p, training=True)
     return _Dropout.apply(x, p, _draw_seed())
+
+
+class _ReLUDropout(torch.autograd.Function):
+    """dropout(relu(x)) saving only its output, which the next layer keeps anyway: the output
+    is nonzero exactly where the input was positive and kept."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, p: float, seed: int) -> torch.Tensor:
+        keep, scale = _keep_mask(x.shape, p, seed)
+        out = x.relu().mul_(keep).mul_(scale)
+        ctx.save_for_backward(out)
+        ctx.scale = scale
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        (out,) = ctx.saved_tensors
+        return grad * (out > 0) * ctx.scale, None, None
+
+
+def relu_dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
+    """``dropout(relu(x))``, the feed-forward activation, in one step that stores one tensor."""
+    if not training or p == 0.0:
+        return F.relu(x)
+    if x.device.type != "cpu":
+        return F.dropout(F.relu(x), p, training=True)
+    return _ReLUDropout.apply(x, p, _draw_seed())
 
 
 class Dropout(nn.Module):

@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from foam.policy.attention import Dropout, MultiheadAttention
+from foam.policy.attention import Dropout, MultiheadAttention, relu_dropout
 
 
 def sine_position_1d(length: int, dim: int) -> torch.Tensor:
@@ -48,11 +48,17 @@ def sine_position_2d(
     return torch.cat([pos_y, pos_x], dim=-1).reshape(height * width, dim)
 
 
-class FeedForward(nn.Sequential):
+class FeedForward(nn.Module):
+    """Linear -> ReLU -> dropout -> Linear."""
+
     def __init__(self, d_model: int, ffn_dim: int, dropout: float):
-        super().__init__(
-            nn.Linear(d_model, ffn_dim), nn.ReLU(), Dropout(dropout), nn.Linear(ffn_dim, d_model)
-        )
+        super().__init__()
+        self.linear1 = nn.Linear(d_model, ffn_dim)
+        self.linear2 = nn.Linear(ffn_dim, d_model)
+        self.dropout = dropout
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.linear2(relu_dropout(self.linear1(x), self.dropout, self.training))
 
 
 class EncoderLayer(nn.Module):
