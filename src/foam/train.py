@@ -268,7 +268,7 @@ class TrainResult:
 
 
 # --------------------------------------------------------------------------------------------
-# Building blocks shared with benchmarks/train_speed.py
+# Optimizer, schedule and data order
 
 
 def make_optimizer(policy: FoamPolicy) -> torch.optim.AdamW:
@@ -293,7 +293,7 @@ def make_scheduler(optimizer: torch.optim.Optimizer, config: TrainConfig):
     return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
 
 
-class ProcessShard(Sampler[int]):
+class _ProcessShard(Sampler[int]):
     """This process's share of each global batch of an endless index stream.
 
     Global batch g is the next ``batch_size * world_size`` indices of ``stream``; rank r takes
@@ -427,7 +427,7 @@ class _Run:
         self.loader = DataLoader(
             self.train_set,
             batch_size=config.batch_size,
-            sampler=ProcessShard(self.stream, config.batch_size, accelerator.num_processes,
+            sampler=_ProcessShard(self.stream, config.batch_size, accelerator.num_processes,
                                  accelerator.process_index),
             num_workers=config.num_workers,
             pin_memory=self.device.type == "cuda",
