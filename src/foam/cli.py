@@ -157,7 +157,8 @@ def cmd_eval(args: argparse.Namespace) -> None:
     tasks = [t.name for t in select_tasks(args.tasks)]
     evaluation = evaluate(args.checkpoint, tasks, args.trials, args.out, goal=args.goal, agg_range=args.agg_range,
                           agg_lambda=args.agg_lambda, query_every=args.query_every, seed=args.seed,
-                          workers=args.workers, videos=args.videos, disturbance=args.disturbance, bf16=args.bf16)
+                          workers=args.workers, videos=args.videos, disturbance=args.disturbance, bf16=args.bf16,
+                          goal_source=args.goal_source, max_steps=args.max_steps, render_size=args.render_size)
     if args.json:
         print(json.dumps(evaluation.results))
         return
@@ -259,7 +260,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tasks", nargs="+", required=True, help="task, scenario or category names, or 'all'")
     p.add_argument("--trials", type=int, default=50, help="rollouts per task")
     p.add_argument("--out", required=True)
-    p.add_argument("--goal", default="oracle", choices=["oracle", "none", "generated"])
+    p.add_argument("--goal", default="oracle", choices=["oracle", "none", "recorded", "generated"])
+    p.add_argument("--goal-source", default=None, help="episode file or folder for --goal recorded")
+    p.add_argument("--max-steps", type=int, default=450)
+    p.add_argument("--render-size", type=parse_size, default=None, help="HxW the camera renders at")
     p.add_argument("--agg-range", type=int, default=100, help="temporal aggregation range r")
     p.add_argument("--agg-lambda", type=float, default=0.01, help="aggregation weight exp(-lambda*i)")
     p.add_argument("--query-every", type=int, default=1, help="query the policy every N steps")
