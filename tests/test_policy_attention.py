@@ -44,7 +44,8 @@ def _inputs(dtype=torch.float64):
 
 def test_dropout_attention_is_softmax_dropout_matmul_with_its_mask():
     q, k, v, allowed = _inputs()
-    keep, scale = _keep_mask(torch.Size([2, 2, 4, 6]), 0.3, 1234)
+    keep, scale = _keep_mask(torch.Size([2, 2, 4, 6]), 0.3, 1234, torch.float64)
+    assert set(keep.unique().tolist()) == {0.0, 1.0}
     scores = (q @ k.transpose(-2, -1) / 3**0.5).masked_fill(~allowed, float("-inf"))
     expected = (scores.softmax(-1) * keep * scale) @ v
     found = _DropoutAttention.apply(q, k, v, allowed, 0.3, 1234)

@@ -3,14 +3,14 @@
 PyTorch's CPU dropout draws each mask element as a separate Bernoulli sample (~8 ns/element on
 the 2-core reference machine, against ~0.5 ns for raw random bits), and attention with dropout
 takes the math kernel, which keeps the (L, S) probabilities and mask of every head for the
-backward pass. At the paper preset (603 encoder tokens, 450 decoder queries, batch 2) that was
-about a fifth of a training step and 1.4 GiB of its memory. On CPU, therefore:
+backward pass. At the paper preset (603 encoder tokens, 450 decoder queries, batch 2) drawing
+masks took 12% of a training step, and the stored maps 1.3 GiB of its peak memory. On CPU:
 
-- a dropout mask is drawn as 32 random bits per element from a generator seeded by one draw
+- a dropout mask is drawn as 16 random bits per element from a generator seeded by one draw
   from torch's global RNG, and regenerated from that seed in backward instead of stored
   (the feed-forward ReLU and its dropout are one step that stores only its output);
-- attention with dropout saves only its inputs and each row's log-sum-exp, and recomputes the
-  probabilities in backward (FlashAttention's recomputation): O(L) memory per head, not O(L*S).
+- attention with dropout saves only its inputs and recomputes the probabilities in backward
+  (FlashAttention's recomputation): O(L) memory per head, not O(L*S).
 
 Both follow torch's global RNG, so seeding it, or restoring its state on resume, reproduces
 every mask. On other devices PyTorch's own kernels are used (fused dropout in SDPA). Without
@@ -27,39 +27,48 @@ from torch import nn
 
 _INT64_MIN = -(2**63)
 _SEED_HIGH = 2**62
-_LANES = 2**32  # a mask element is one int32 lane of the random int64 words
+_LANES = 2**16  # a mask element is one int16 lane of the random int64 words
 
 
 def _draw_seed() -> int:
     return int(torch.randint(_SEED_HIGH, (), dtype=torch.int64))
 
 
-def _keep_mask(shape: torch.Size, p: float, seed: int) -> tuple[torch.Tensor, float]:
-    """(bool mask, True = kept, with P(dropped) = round(p * 2**32) / 2**32; 1 / P(kept)).
+def _keep_mask(
+    shape: torch.Size, p: float, seed: int, dtype: torch.dtype
+) -> tuple[torch.Tensor, float]:
+    """(0 = dropped / 1 = kept, in ``dtype``; 1 / P(kept)), P(dropped) = round(p*2**16) / 2**16.
 
-    The rate differs from ``p`` by under 2**-33, and the scale uses the exact rate, so the
-    output stays unbiased.
+    Sixteen random bits per element halve the generator's time (MT19937 is serial, and was
+    the costliest step of attention with dropout) against 32; the rate moves by at most 2**-17
+    (0.1 -> 0.1000061), and the scale uses the rate actually drawn, so outputs stay unbiased.
+    The mask is a number, not a bool: CPU kernels multiply by it ~5x faster than they apply a
+    bool mask (masked_fill, where).
     """
     generator = torch.Generator().manual_seed(seed)
     count = math.prod(shape)
-    words = torch.empty((count + 1) // 2, dtype=torch.int64)
+    words = torch.empty((count + 3) // 4, dtype=torch.int64)
     words.random_(_INT64_MIN, None, generator=generator)  # all 64 bits uniform
-    lanes = words.view(torch.int32)[:count].view(shape)
+    lanes = words.view(torch.int16)[:count].view(shape)
     dropped = round(p * _LANES)
-    return lanes >= dropped - _LANES // 2, _LANES / (_LANES - dropped)
+    # A lane is kept when >= threshold; clamping to [threshold - 1, threshold] and shifting
+    # maps it to 0 or 1 in int16 arithmetic, which cannot overflow.
+    threshold = dropped - _LANES // 2
+    keep = lanes.clamp_(threshold - 1, threshold).sub_(threshold - 1).to(dtype)
+    return keep, _LANES / (_LANES - dropped)
 
 
 class _Dropout(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x: torch.Tensor, p: float, seed: int) -> torch.Tensor:
-        keep, scale = _keep_mask(x.shape, p, seed)
+        keep, scale = _keep_mask(x.shape, p, seed, x.dtype)
         ctx.p, ctx.seed = p, seed
-        return x * keep * scale
+        return keep.mul_(x).mul_(scale)
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
-        keep, scale = _keep_mask(grad.shape, ctx.p, ctx.seed)
-        return grad * keep * scale, None, None
+        keep, scale = _keep_mask(grad.shape, ctx.p, ctx.seed, grad.dtype)
+        return keep.mul_(grad).mul_(scale), None, None
 
 
 def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
@@ -77,8 +86,8 @@ class _ReLUDropout(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x: torch.Tensor, p: float, seed: int) -> torch.Tensor:
-        keep, scale = _keep_mask(x.shape, p, seed)
-        out = x.relu().mul_(keep).mul_(scale)
+        keep, scale = _keep_mask(x.shape, p, seed, x.dtype)
+        out = keep.mul_(x.relu()).mul_(scale)
         ctx.save_for_backward(out)
         ctx.scale = scale
         return out
@@ -86,7 +95,8 @@ class _ReLUDropout(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
         (out,) = ctx.saved_tensors
-        return grad * (out > 0) * ctx.scale, None, None
+        # sign(out) is 1 where the unit passed, 0 elsewhere (out >= 0).
+        return out.sign().mul_(grad).mul_(ctx.scale), None, None
 
 
 def relu_dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
@@ -114,49 +124,45 @@ class Dropout(nn.Module):
         return f"p={self.p}"
 
 
-def _at_least_fp32(dtype: torch.dtype) -> torch.dtype:
-    # bf16 scores lose the small probabilities the softmax backward needs.
-    return torch.promote_types(dtype, torch.float32)
-
-
-def _probabilities(
-    q: torch.Tensor, k: torch.Tensor, allowed: torch.Tensor | None, lse: torch.Tensor | None
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """softmax(q k^T / sqrt(d)), at least float32, and its row log-sum-exp (reused when given)."""
-    scores = torch.matmul(q, k.transpose(-2, -1)).to(_at_least_fp32(q.dtype))
-    scores.mul_(q.shape[-1] ** -0.5)
+def _probabilities(q: torch.Tensor, k: torch.Tensor, allowed: torch.Tensor | None) -> torch.Tensor:
+    """softmax(q k^T / sqrt(d)) in q's dtype (the softmax kernel accumulates in float32)."""
+    scores = torch.matmul(q * q.shape[-1] ** -0.5, k.transpose(-2, -1))
     if allowed is not None:
-        scores.masked_fill_(~allowed, float("-inf"))
-    if lse is None:
-        lse = scores.logsumexp(-1, keepdim=True)
-    return scores.sub_(lse).exp_(), lse
+        # An additive bias broadcasts in one vectorised pass; masked_fill with a bool is slow.
+        bias = torch.zeros(allowed.shape, dtype=scores.dtype, device=scores.device)
+        scores = scores + bias.masked_fill_(~allowed, float("-inf"))
+    return torch.softmax(scores, dim=-1)
 
 
 class _DropoutAttention(torch.autograd.Function):
-    """dropout(softmax(q k^T / sqrt(d))) v, keeping q, k, v and the log-sum-exp for backward."""
+    """dropout(softmax(q k^T / sqrt(d))) v, keeping only q, k, v for backward.
+
+    Autocast is off inside: the inputs already carry the precision chosen for them, and the
+    recomputation in backward must repeat the forward's arithmetic exactly.
+    """
 
     @staticmethod
     def forward(ctx, q, k, v, allowed, p: float, seed: int) -> torch.Tensor:
-        probs, lse = _probabilities(q, k, allowed, None)
-        keep, scale = _keep_mask(probs.shape, p, seed)
-        out = torch.matmul(probs.mul_(keep).mul_(scale).to(v.dtype), v)
-        ctx.save_for_backward(q, k, v, allowed, lse)
+        with torch.autocast(q.device.type, enabled=False):
+            probs = _probabilities(q, k, allowed)
+            keep, scale = _keep_mask(probs.shape, p, seed, probs.dtype)
+            out = torch.matmul(probs.mul_(keep), v * scale)
+        ctx.save_for_backward(q, k, v, allowed)
         ctx.p, ctx.seed = p, seed
         return out
 
     @staticmethod
     def backward(ctx, grad_out: torch.Tensor):
-        q, k, v, allowed, lse = ctx.saved_tensors
-        probs, _ = _probabilities(q, k, allowed, lse)
-        keep, scale = _keep_mask(probs.shape, ctx.p, ctx.seed)
-        kept = keep * scale
-        grad_v = torch.matmul((probs * kept).to(v.dtype).transpose(-2, -1), grad_out)
-        grad_probs = torch.matmul(grad_out, v.transpose(-2, -1)).to(probs.dtype).mul_(kept)
-        # Softmax backward: dS = P * (dP - sum_j P_j dP_j).
-        row = (grad_probs * probs).sum(-1, keepdim=True)
-        grad_scores = probs.mul_(grad_probs.sub_(row)).mul_(q.shape[-1] ** -0.5).to(q.dtype)
-        grad_q = torch.matmul(grad_scores, k)
-        grad_k = torch.matmul(grad_scores.transpose(-2, -1), q)
+        q, k, v, allowed = ctx.saved_tensors
+        with torch.enable_grad(), torch.autocast(q.device.type, enabled=False):
+            # Recompute the probabilities with a graph, so autograd's softmax and matmul
+            # backward give the query and key gradients.
+            q_, k_ = q.detach().requires_grad_(), k.detach().requires_grad_()
+            probs = _probabilities(q_, k_, allowed)
+            keep, scale = _keep_mask(probs.shape, ctx.p, ctx.seed, probs.dtype)
+            grad_v = torch.matmul((probs.detach() * keep).transpose(-2, -1), grad_out).mul_(scale)
+            grad_probs = torch.matmul(grad_out * scale, v.transpose(-2, -1)).mul_(keep)
+            grad_q, grad_k = torch.autograd.grad(probs, (q_, k_), grad_probs)
         return grad_q, grad_k, grad_v, None, None, None
 
 
