@@ -321,7 +321,12 @@ class PolicyCore(nn.Module):
             # Gather the goal-aligned query first: the release projected all k queries to
             # n_goal_tokens*d values each and kept one.
             selected = query_features[torch.arange(batch, device=goal_index.device), goal_index]
-            output.foresight = self.foresight_head(selected).view(batch, self.n_goal_tokens, d)
+            # In float32 even under autocast: a few rows against the head's n_goal_tokens*d x d
+            # weight (78 M at the paper preset) are bound by reading that weight, and casting
+            # it to bf16 and its gradient back each step cost more than the product itself.
+            with torch.autocast(selected.device.type, enabled=False):
+                foresight = self.foresight_head(selected.float())
+            output.foresight = foresight.view(batch, self.n_goal_tokens, d)
             output.foresight_target = goal_tokens
         return output
 
