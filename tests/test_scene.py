@@ -34,8 +34,11 @@ def test_randomization_ranges_are_configurable():
     spread = np.ptp(np.array(positions), axis=0)
     assert spread.max() < 0.013, "with the centre pinned only the slot jitter remains"
     default = foam.make("pick_right_blue_block", cameras=())
-    spread_default = np.ptp([default.reset(seed=s)[0]["qpos"][:1] * 0 + default.unwrapped.sim.body_pos(
-        "right_blue_block")[:2] for s in range(6)], axis=0)
+    default_positions = []
+    for seed in range(6):
+        default.reset(seed=seed)
+        default_positions.append(default.unwrapped.sim.body_pos("right_blue_block")[:2])
+    spread_default = np.ptp(np.array(default_positions), axis=0)
     assert spread_default.max() > 0.02
 
 

@@ -109,7 +109,7 @@ class FoamEnv(gym.Env):
         self._initial_state = self.get_state()
         self._step = 0
         self._held = 0
-        return self._observation(), self._info(success=False)
+        return self._observation(), self._info(success=False, progress=self.progress())
 
     def step(self, action):
         action = np.asarray(action, dtype=np.float64)
@@ -122,12 +122,13 @@ class FoamEnv(gym.Env):
         # MuJoCo resets the data itself when accelerations blow up; both count as unstable.
         unstable = (self.sim.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0
                     or not np.all(np.isfinite(self.sim.data.qpos)))
-        now = (not unstable) and self.success_now()
-        self._held = self._held + 1 if now else 0
+        # Stage 4 is the success predicate, so one progress call per step serves both.
+        progress = 0 if unstable else self.progress()
+        self._held = self._held + 1 if progress == 4 else 0
         success = self._held >= self.hold_steps
-        info = self._info(success=success)
+        info = self._info(success=success, progress=progress)
         info["unstable"] = bool(unstable)
-        reward = 0.0 if unstable else float(info["progress"])
+        reward = float(progress)
         return self._observation(), reward, success or unstable, self._step >= self.max_steps, info
 
     def render(self):
@@ -142,9 +143,6 @@ class FoamEnv(gym.Env):
     # --- helpers --------------------------------------------------------------------------
     def progress(self) -> int:
         return int(self.scenario.progress(self.sim, self.task, self.options, self.scene))
-
-    def success_now(self) -> bool:
-        return bool(self.scenario.success(self.sim, self.task, self.options, self.scene))
 
     @property
     def initial_state(self) -> np.ndarray | None:
@@ -170,7 +168,7 @@ class FoamEnv(gym.Env):
             observation["images"] = {camera: self._render_camera(camera) for camera in self.cameras}
         return observation
 
-    def _info(self, success: bool) -> dict[str, Any]:
+    def _info(self, success: bool, progress: int) -> dict[str, Any]:
         return {
             "task": self.task.name,
             "instruction": self.task.instruction,
@@ -178,7 +176,7 @@ class FoamEnv(gym.Env):
             "initial_state": self.initial_state,
             "step": self._step,
             "success": bool(success),
-            "progress": self.progress(),
+            "progress": progress,
         }
 
 

@@ -74,7 +74,6 @@ class Expert:
     def __init__(self, sim: Sim, plan: Plan, ik: IKConfig = IKConfig(), action_noise: float = 0.0,
                  noise_seed: int | None = None):
         self.sim = sim
-        self.plan = plan
         self.step_count = 0
         self.ik = ArmIK(sim, tuple(plan.arms), ik)
         self.ik.reset(sim.data.qpos)

@@ -54,7 +54,8 @@ class Scenario:
         build: (spec, options, scene) -> None, adds the props.
         sample: (sim, task, options, scene, rng) -> None, writes the randomized initial state.
         success: (sim, task, options, scene) -> bool, the physical predicate (no hold time).
-        progress: (sim, task, options, scene) -> int in 0..4, shaped diagnostic stages.
+        progress: (sim, task, options, scene) -> int in 0..4, shaped diagnostic stages; 4 exactly
+            when ``success`` holds (the env counts the hold time from it).
         plan: (sim, task, options, scene) -> Plan, the scripted expert's waypoints.
     """
 

@@ -109,20 +109,6 @@ def push(contact: np.ndarray, push_direction: np.ndarray, distance: float, tip_o
     ]
 
 
-def place(position: np.ndarray, yaw: float, release_height: float, clearance: float = 0.10,
-          timing: Timing = Timing()) -> list[Waypoint]:
-    """Carry the held object above ``position``, lower it, open, back off upward."""
-    rot = down_rotation(yaw)
-    release = position + np.array([0.0, 0.0, release_height])
-    above = release + np.array([0.0, 0.0, clearance])
-    return [
-        Waypoint(above, rot, CLOSED, timing.transport, "carry"),
-        Waypoint(release, rot, CLOSED, timing.descend, "lower"),
-        Waypoint(release, rot, OPEN, timing.grip, "release"),
-        Waypoint(above, rot, OPEN, timing.retreat, "retreat"),
-    ]
-
-
 def go_home(home_pos: np.ndarray, home_rot: np.ndarray, home_joints: np.ndarray, gripper: float,
             steps: int = Timing.home) -> list[Waypoint]:
     """Back along a straight tcp path to the home pose (away from what the arm worked on), then
