@@ -40,8 +40,10 @@ def run_case(preset: str, precision: str, batch_size: int, steps: int, warmup: i
 
     from foam.policy.config import PolicyConfig
     from foam.policy.policy import FoamPolicy, NormalizationStats
+    from foam.runtime import keep_freed_memory
     from foam.train import make_optimizer
 
+    keep_freed_memory()  # as train() does
     accelerator = Accelerator(mixed_precision=precision, cpu=True)
     config = PolicyConfig.preset("foam", preset)
     features = config.features

@@ -202,6 +202,23 @@ def test_gathered_foresight_head_matches_applying_it_to_every_query():
     assert abs(ungathered_loss - terms["foresight"]) < 1e-5
 
 
+def test_posterior_computing_only_cls_in_its_last_layer_changes_nothing():
+    policy, batch = build("foam")
+    posterior = policy.core.posterior.eval()
+    qpos = policy.normalize_qpos(batch["qpos"])
+    actions = policy.normalize_action(batch["action"])
+    mu, logvar = posterior(qpos, actions, batch["action_pad"])
+    # The same tokens through every layer in full, CLS read at the end.
+    prefix = [posterior.cls.expand(BATCH, -1, -1), posterior.qpos_proj(qpos)[:, None]]
+    tokens = torch.cat([*prefix, posterior.action_proj(actions)], dim=1)
+    padding = torch.cat([torch.zeros(BATCH, 2, dtype=torch.bool), batch["action_pad"]], dim=1)
+    full = posterior.encoder(tokens, posterior.pos, padding)
+    assert full.shape[1] == tokens.shape[1]
+    expected_mu, expected_logvar = posterior.to_latent(full[:, 0]).chunk(2, dim=-1)
+    assert torch.allclose(mu, expected_mu, atol=1e-6)
+    assert torch.allclose(logvar, expected_logvar, atol=1e-6)
+
+
 def test_stop_gradient_keeps_the_foresight_target_from_moving():
     grads = {}
     for stop_gradient in (True, False):

@@ -59,6 +59,7 @@ from foam.policy.policy import (
     FoamPolicy,
     NormalizationStats,
 )
+from foam.runtime import keep_freed_memory
 
 logger = logging.getLogger(__name__)
 
@@ -331,6 +332,7 @@ def train(config: TrainConfig, instruction_table: InstructionTable | None = None
     """
     from accelerate import Accelerator
 
+    keep_freed_memory()
     accelerator = Accelerator(
         mixed_precision=config.mixed_precision,
         gradient_accumulation_steps=config.gradient_accumulation_steps,

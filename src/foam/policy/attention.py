@@ -6,8 +6,9 @@ takes the math kernel, which keeps the (L, S) probabilities and mask of every he
 backward pass. At the paper preset (603 encoder tokens, 450 decoder queries, batch 2) drawing
 masks took 12% of a training step, and the stored maps 1.3 GiB of its peak memory. On CPU:
 
-- a dropout mask is drawn as 16 random bits per element from a generator seeded by one draw
-  from torch's global RNG, and regenerated from that seed in backward instead of stored
+- a dropout mask is drawn as 16 random bits per element from NumPy's SFC64 generator (twice
+  as fast as torch's MT19937) seeded by one draw from torch's global RNG, and regenerated
+  from that seed in backward instead of stored
   (the feed-forward ReLU and its dropout are one step that stores only its output);
 - attention with dropout saves only its inputs and recomputes the probabilities in backward
   (FlashAttention's recomputation): O(L) memory per head, not O(L*S).
@@ -21,11 +22,11 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-_INT64_MIN = -(2**63)
 _SEED_HIGH = 2**62
 _LANES = 2**16  # a mask element is one int16 lane of the random int64 words
 
@@ -39,17 +40,15 @@ def _keep_mask(
 ) -> tuple[torch.Tensor, float]:
     """(0 = dropped / 1 = kept, in ``dtype``; 1 / P(kept)), P(dropped) = round(p*2**16) / 2**16.
 
-    Sixteen random bits per element halve the generator's time (MT19937 is serial, and was
+    Sixteen random bits per element halve the generator's time (the generator is serial, and was
     the costliest step of attention with dropout) against 32; the rate moves by at most 2**-17
     (0.1 -> 0.1000061), and the scale uses the rate actually drawn, so outputs stay unbiased.
     The mask is a number, not a bool: CPU kernels multiply by it ~5x faster than they apply a
     bool mask (masked_fill, where).
     """
-    generator = torch.Generator().manual_seed(seed)
     count = math.prod(shape)
-    words = torch.empty((count + 3) // 4, dtype=torch.int64)
-    words.random_(_INT64_MIN, None, generator=generator)  # all 64 bits uniform
-    lanes = words.view(torch.int16)[:count].view(shape)
+    words = np.random.SFC64(seed).random_raw((count + 3) // 4)  # all 64 bits uniform
+    lanes = torch.from_numpy(words.view(np.int16)[:count]).view(shape)
     dropped = round(p * _LANES)
     # A lane is kept when >= threshold; clamping to [threshold - 1, threshold] and shifting
     # maps it to 0 or 1 in int16 arithmetic, which cannot overflow.

@@ -35,6 +35,7 @@ from foam.policy.vision import (
     load_imagenet_weights,
     notice_once,
 )
+from foam.policy.wide_linear import wide_linear
 
 OBSERVATION_TYPE, GOAL_TYPE = 0, 1
 
@@ -325,7 +326,8 @@ class PolicyCore(nn.Module):
             # weight (78 M at the paper preset) are bound by reading that weight, and casting
             # it to bf16 and its gradient back each step cost more than the product itself.
             with torch.autocast(selected.device.type, enabled=False):
-                foresight = self.foresight_head(selected.float())
+                head = self.foresight_head
+                foresight = wide_linear(selected.float(), head.weight, head.bias)
             output.foresight = foresight.view(batch, self.n_goal_tokens, d)
             output.foresight_target = goal_tokens
         return output

@@ -73,11 +73,17 @@ class EncoderLayer(nn.Module):
         self.dropout = Dropout(dropout)
 
     def forward(
-        self, x: torch.Tensor, pos: torch.Tensor, key_padding_mask: torch.Tensor | None = None
+        self,
+        x: torch.Tensor,
+        pos: torch.Tensor,
+        key_padding_mask: torch.Tensor | None = None,
+        n_outputs: int | None = None,
     ) -> torch.Tensor:
-        q = k = x + pos
+        """``n_outputs``: compute only the first n tokens' outputs (the rest still attended to)."""
+        k = x + pos
+        q, residual = (k, x) if n_outputs is None else (k[:, :n_outputs], x[:, :n_outputs])
         attended = self.self_attn(q, k, x, key_padding_mask=key_padding_mask)
-        x = self.norm1(x + self.dropout(attended))
+        x = self.norm1(residual + self.dropout(attended))
         return self.norm2(x + self.dropout(self.ffn(x)))
 
 
@@ -116,10 +122,16 @@ class TransformerEncoder(nn.Module):
         )
 
     def forward(
-        self, x: torch.Tensor, pos: torch.Tensor, key_padding_mask: torch.Tensor | None = None
+        self,
+        x: torch.Tensor,
+        pos: torch.Tensor,
+        key_padding_mask: torch.Tensor | None = None,
+        n_outputs: int | None = None,
     ) -> torch.Tensor:
-        for layer in self.layers:
-            x = layer(x, pos, key_padding_mask)
+        """``n_outputs``: return only the first n tokens, skipping the last layer's others."""
+        last = len(self.layers) - 1
+        for index, layer in enumerate(self.layers):
+            x = layer(x, pos, key_padding_mask, n_outputs if index == last else None)
         return x
 
 
@@ -190,7 +202,9 @@ class CVAEPosterior(nn.Module):
         tokens = torch.cat([*prefix, self.action_proj(actions)], dim=1)
         prefix_pad = torch.zeros(batch, len(prefix), dtype=torch.bool, device=actions.device)
         padding = torch.cat([prefix_pad, action_pad], dim=1)
-        encoded = self.encoder(tokens, self.pos.to(tokens.dtype), key_padding_mask=padding)
+        # Only CLS is read, so the last layer computes CLS alone (same result, and most of
+        # that layer's work is skipped).
+        encoded = self.encoder(tokens, self.pos.to(tokens.dtype), padding, n_outputs=1)
         mu, logvar = self.to_latent(encoded[:, 0]).chunk(2, dim=-1)
         return mu, logvar
 
