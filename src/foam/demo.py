@@ -22,9 +22,9 @@ class DemoConfig:
     episodes: int = 12
     image_size: tuple[int, int] = (96, 128)
     policy: str = "foam"
-    steps: int = 1500
+    steps: int = 2500
     batch_size: int = 16
-    trials: int = 10
+    trials: int = 20
     workers: int = 2
     videos: int = 3
 

@@ -7,11 +7,11 @@ backward pass. At the paper preset (603 encoder tokens, 450 decoder queries, bat
 masks took 12% of a training step, and the stored maps 1.3 GiB of its peak memory. On CPU:
 
 - a dropout mask is drawn as 16 random bits per element from NumPy's SFC64 generator (twice
-  as fast as torch's MT19937) seeded by one draw from torch's global RNG, and regenerated
-  from that seed in backward instead of stored
+  as fast as torch's MT19937) seeded by one draw from torch's global RNG, and kept for
+  backward as packed bits (1/16 of a bf16 mask's memory, and far cheaper than drawing again)
   (the feed-forward ReLU and its dropout are one step that stores only its output);
-- attention with dropout saves only its inputs and recomputes the probabilities in backward
-  (FlashAttention's recomputation): O(L) memory per head, not O(L*S).
+- attention with dropout saves only its inputs (and the mask's bits) and recomputes the
+  probabilities in backward (FlashAttention's recomputation): O(L) memory per head, not O(L*S).
 
 Both follow torch's global RNG, so seeding it, or restoring its state on resume, reproduces
 every mask. On other devices PyTorch's own kernels are used (fused dropout in SDPA). Without
@@ -35,43 +35,60 @@ def _draw_seed() -> int:
     return int(torch.randint(_SEED_HIGH, (), dtype=torch.int64))
 
 
-def _keep_mask(
-    shape: torch.Size, p: float, seed: int, dtype: torch.dtype
-) -> tuple[torch.Tensor, float]:
-    """(0 = dropped / 1 = kept, in ``dtype``; 1 / P(kept)), P(dropped) = round(p*2**16) / 2**16.
+def _draw_keep(shape: torch.Size, p: float, seed: int) -> tuple[torch.Tensor, float]:
+    """(bool mask, True = kept; 1 / P(kept)), with P(dropped) = round(p*2**16) / 2**16.
 
     Sixteen random bits per element halve the generator's time (the generator is serial, and was
     the costliest step of attention with dropout) against 32; the rate moves by at most 2**-17
     (0.1 -> 0.1000061), and the scale uses the rate actually drawn, so outputs stay unbiased.
-    The mask is a number, not a bool: CPU kernels multiply by it ~5x faster than they apply a
-    bool mask (masked_fill, where).
     """
     count = math.prod(shape)
     words = np.random.SFC64(seed).random_raw((count + 3) // 4)  # all 64 bits uniform
     lanes = torch.from_numpy(words.view(np.int16)[:count]).view(shape)
     dropped = round(p * _LANES)
-    # A lane is kept when >= threshold; clamping to [threshold - 1, threshold] and shifting
-    # maps it to 0 or 1 in int16 arithmetic, which cannot overflow.
-    threshold = dropped - _LANES // 2
-    keep = lanes.clamp_(threshold - 1, threshold).sub_(threshold - 1).to(dtype)
-    return keep, _LANES / (_LANES - dropped)
+    # Lanes are uniform over [-2**15, 2**15): exactly LANES - dropped of them reach threshold.
+    return lanes >= dropped - _LANES // 2, _LANES / (_LANES - dropped)
+
+
+def _as_number(keep: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """0/1 in ``dtype``: CPU kernels multiply by a number ~5x faster than by a bool mask, and
+    converting through uint8 is ~5x faster than from bool."""
+    return keep.view(torch.uint8).to(dtype)
+
+
+def _pack(keep: torch.Tensor) -> np.ndarray:
+    """One bit per element: what backward keeps of a mask."""
+    return np.packbits(keep.numpy().reshape(-1))
+
+
+def _unpack(bits: np.ndarray, shape: torch.Size) -> torch.Tensor:
+    keep = np.unpackbits(bits, count=math.prod(shape)).view(np.bool_)
+    return torch.from_numpy(keep).view(shape)
+
+
+def _keep_mask(
+    shape: torch.Size, p: float, seed: int, dtype: torch.dtype
+) -> tuple[torch.Tensor, float]:
+    """(0 = dropped / 1 = kept, in ``dtype``; 1 / P(kept)) for a seed."""
+    keep, scale = _draw_keep(shape, p, seed)
+    return _as_number(keep, dtype), scale
 
 
 class _Dropout(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x: torch.Tensor, p: float, seed: int) -> torch.Tensor:
-        keep, scale = _keep_mask(x.shape, p, seed, x.dtype)
-        ctx.p, ctx.seed = p, seed
-        return keep.mul_(x).mul_(scale)
+        keep, scale = _draw_keep(x.shape, p, seed)
+        ctx.bits, ctx.scale = _pack(keep), scale
+        return _as_number(keep, x.dtype).mul_(x).mul_(scale)
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
-        keep, scale = _keep_mask(grad.shape, ctx.p, ctx.seed, grad.dtype)
-        return keep.mul_(grad).mul_(scale), None, None
+        keep = _as_number(_unpack(ctx.bits, grad.shape), grad.dtype)
+        return keep.mul_(grad).mul_(ctx.scale), None, None
 
 
 def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
-    """``F.dropout`` with a mask drawn cheaply and recomputed in backward on CPU."""
+    """``F.dropout`` with a mask drawn cheaply and kept as bits for backward on CPU."""
     if not training or p == 0.0:
         return x
     if x.device.type != "cpu":
@@ -144,10 +161,10 @@ class _DropoutAttention(torch.autograd.Function):
     def forward(ctx, q, k, v, allowed, p: float, seed: int) -> torch.Tensor:
         with torch.autocast(q.device.type, enabled=False):
             probs = _probabilities(q, k, allowed)
-            keep, scale = _keep_mask(probs.shape, p, seed, probs.dtype)
-            out = torch.matmul(probs.mul_(keep), v * scale)
+            keep, scale = _draw_keep(probs.shape, p, seed)
+            out = torch.matmul(probs.mul_(_as_number(keep, probs.dtype)), v * scale)
         ctx.save_for_backward(q, k, v, allowed)
-        ctx.p, ctx.seed = p, seed
+        ctx.bits, ctx.scale = _pack(keep), scale
         return out
 
     @staticmethod
@@ -158,7 +175,7 @@ class _DropoutAttention(torch.autograd.Function):
             # backward give the query and key gradients.
             q_, k_ = q.detach().requires_grad_(), k.detach().requires_grad_()
             probs = _probabilities(q_, k_, allowed)
-            keep, scale = _keep_mask(probs.shape, ctx.p, ctx.seed, probs.dtype)
+            keep, scale = _as_number(_unpack(ctx.bits, probs.shape), probs.dtype), ctx.scale
             grad_v = torch.matmul((probs.detach() * keep).transpose(-2, -1), grad_out).mul_(scale)
             grad_probs = torch.matmul(grad_out * scale, v.transpose(-2, -1)).mul_(keep)
             grad_q, grad_k = torch.autograd.grad(probs, (q_, k_), grad_probs)
