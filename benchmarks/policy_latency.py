@@ -4,12 +4,14 @@
 
 For the policy at the ``cpu`` preset and at the ``paper`` preset (480x640, k = 450), in fp32
 and under bf16 autocast, times what ``foam eval`` does each control step with query_every = 1:
-``predict_chunk`` on one observation, then ``TemporalAggregator.add`` and ``.action``. Each
-figure is the median over ``--steps`` steps after ``--warmup`` steps. The weights are random
-(speed does not depend on them). Also reports, per configuration, the median time spent in
-each top-level part of the network (observation encoder, goal encoder, transformer encoder,
-decoder), measured with forward hooks in separate timed passes, so the profile never slows
-the headline number, and bf16 with the network in channels-last layout. Prints one JSON line.
+``predict_chunk`` on one observation with the goal encoded once per rollout
+(``encode_goal``, timed apart as ``*_goal_encoding_ms``), then ``TemporalAggregator.add`` and
+``.action``. Each figure is the median over ``--steps`` steps after ``--warmup`` steps. The
+weights are random (speed does not depend on them). Also reports, per configuration, the
+median time spent in each top-level part of the network (observation encoder, goal encoder,
+transformer encoder, decoder) for a pass that encodes the goal too, measured with forward
+hooks in separate timed passes, so the profile never slows the headline number. Prints one
+JSON line.
 On a shared machine, run it when nothing else is: two threads stall on a busy core.
 """
 
@@ -27,6 +29,7 @@ import torch
 from foam.policy.aggregation import TemporalAggregator
 from foam.policy.config import PolicyConfig
 from foam.policy.policy import FoamPolicy, NormalizationStats
+from foam.runtime import keep_freed_memory
 
 # Targets from the issue: the authors report 552 ms per step for FoAM.
 TARGET_MS = {"cpu": 20.0, "paper": 200.0}
@@ -58,22 +61,33 @@ def autocast(bf16: bool):
     return torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
 
 
-def control_step_ms(model: FoamPolicy, bf16: bool, steps: int, warmup: int) -> list[float]:
+def control_step_ms(
+    model: FoamPolicy, bf16: bool, steps: int, warmup: int
+) -> tuple[list[float], float]:
+    """ms per control step (a new observation each step, the goal encoded once per rollout as
+    the evaluator does), and ms of that one goal encoding."""
     f = model.config.features
     aggregator = TemporalAggregator(f.chunk_size, f.action_dim, agg_range=100, agg_lambda=0.01)
     generator = torch.Generator().manual_seed(0)
+    episode = make_batch(model.config, generator)
+    with torch.inference_mode(), autocast(bf16):
+        model.encode_goal(episode)  # warm-up
+        start = time.perf_counter()
+        goal_tokens = model.encode_goal(episode)
+        goal_ms = (time.perf_counter() - start) * 1e3
     times = []
     for t in range(warmup + steps):
-        batch = make_batch(model.config, generator)
+        batch = {**make_batch(model.config, generator), **{
+            key: episode[key] for key in ("goal_image", "instruction_embedding") if key in episode}}
         start = time.perf_counter()
         with torch.inference_mode(), autocast(bf16):
-            chunk = model.predict_chunk(batch)[0].numpy()
+            chunk = model.predict_chunk(batch, goal_tokens=goal_tokens)[0].numpy()
         aggregator.add(chunk, t)
         aggregator.action(t)
         elapsed = (time.perf_counter() - start) * 1e3
         if t >= warmup:
             times.append(elapsed)
-    return times
+    return times, goal_ms
 
 
 def part_ms(model: FoamPolicy, bf16: bool, passes: int) -> dict[str, float]:
@@ -123,6 +137,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    keep_freed_memory()  # as foam eval does
     result = {
         "benchmark": "policy_latency", "policy": args.policy, "threads": args.threads,
         "steps": args.steps, "warmup": args.warmup, "torch": torch.__version__,
@@ -137,14 +152,10 @@ def main() -> None:
         result[f"{preset}_target_ms"] = TARGET_MS.get(preset)
         for precision in args.precisions.split(","):
             bf16 = precision == "bf16"
-            times = control_step_ms(model, bf16, args.steps, args.warmup)
+            times, goal_ms = control_step_ms(model, bf16, args.steps, args.warmup)
             result[f"{preset}_{precision}_ms"] = round(statistics.median(times), 2)
+            result[f"{preset}_{precision}_goal_encoding_ms"] = round(goal_ms, 2)
             result[f"{preset}_{precision}_parts_ms"] = part_ms(model, bf16, args.profile_passes)
-        # A layout change only (weights and activations NHWC): a candidate speed-up that
-        # needs no change to the network.
-        model.core.to(memory_format=torch.channels_last)
-        times = control_step_ms(model, True, args.steps, args.warmup)
-        result[f"{preset}_bf16_channels_last_ms"] = round(statistics.median(times), 2)
     print(json.dumps(result))
 
 

@@ -41,3 +41,37 @@ def test_bad_input_is_one_line_and_nonzero(tmp_path):
 def test_import_foam_is_light():
     code = "import sys, foam; foam.tasks(); print(any(m.startswith(('torch', 'diffusers')) for m in sys.modules))"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "False"
+
+
+def test_train_flags_reach_the_config(monkeypatch, capsys, tmp_path):
+    import foam.train
+
+    seen = []
+
+    class Result:
+        def summary(self):
+            return "trained it"
+
+    monkeypatch.setattr(foam.train, "train", lambda config: seen.append(config) or Result())
+    argv = ["train", "--policy", "foam", "--data", str(tmp_path), "--out", str(tmp_path / "run"),
+            "--preset", "cpu", "--steps", "30", "--grad-accum", "2", "--backbone-lr", "3e-6",
+            "--schedule", "cosine", "--warmup-steps", "5", "--grad-clip-norm", "1.5",
+            "--eval-every", "10", "--val-fraction", "0.2", "--cpu", "--mixed-precision", "bf16"]
+    assert main(argv) == 0
+    config = seen[0]
+    assert (config.gradient_accumulation_steps, config.backbone_lr, config.schedule) == (2, 3e-6, "cosine")
+    assert (config.warmup_steps, config.grad_clip_norm, config.eval_every) == (5, 1.5, 10)
+    assert (config.val_fraction, config.cpu, config.mixed_precision, config.steps) == (0.2, True, "bf16", 30)
+    assert capsys.readouterr().out.strip() == "trained it"
+
+
+def test_missing_optional_dependency_is_one_line(monkeypatch, capsys, tmp_path):
+    import foam.train
+
+    def train(config):
+        raise ImportError("--wandb needs Weights & Biases: pip install wandb")
+
+    monkeypatch.setattr(foam.train, "train", train)
+    argv = ["train", "--policy", "foam", "--data", str(tmp_path), "--out", str(tmp_path / "r"), "--wandb"]
+    assert main(argv) == 2
+    assert capsys.readouterr().err.strip() == "foam train: error: --wandb needs Weights & Biases: pip install wandb"

@@ -219,6 +219,35 @@ def test_posterior_computing_only_cls_in_its_last_layer_changes_nothing():
     assert torch.allclose(logvar, expected_logvar, atol=1e-6)
 
 
+@pytest.mark.parametrize("name, goal_encoder", [
+    ("foam", "shared"), ("foam", "trainable"), ("gimg_act", "shared"), ("foam_no_fa", "trainable"),
+])
+def test_goal_encoded_once_gives_the_same_actions_as_the_goal_image(name, goal_encoder):
+    policy, batch = build(name, goal_encoder=goal_encoder)
+    # A few training steps move the batch-norm statistics away from their initial values.
+    optimizer = torch.optim.AdamW(policy.parameter_groups())
+    for _ in range(2):
+        loss, _ = policy(batch)
+        loss.backward()
+        optimizer.step()
+        optimizer.zero_grad()
+    inputs = inference_batch(batch)
+    expected = policy.predict_chunk(inputs)
+    goal_tokens = policy.encode_goal(inputs)
+    assert goal_tokens.shape == (BATCH, policy.core.n_goal_tokens, policy.config.d_model)
+    assert policy.training, "encoding a goal leaves the mode as it was"
+    without_image = {k: v for k, v in inputs.items() if k != "goal_image"}
+    found = policy.predict_chunk(without_image, goal_tokens=goal_tokens)
+    assert torch.allclose(found, expected, atol=1e-5)
+    other_goal = policy.encode_goal({**inputs, "goal_image": inputs["goal_image"].flip(0)})
+    assert not torch.allclose(policy.predict_chunk(without_image, goal_tokens=other_goal), found)
+
+
+def test_policies_without_goals_encode_none():
+    policy, batch = build("mt_act")
+    assert policy.encode_goal(inference_batch(batch)) is None
+
+
 def test_stop_gradient_keeps_the_foresight_target_from_moving():
     grads = {}
     for stop_gradient in (True, False):

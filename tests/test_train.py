@@ -140,7 +140,7 @@ def test_output_folder_layout(foam_run):
     assert Path(result.checkpoint) == checkpoints / "000008"
     step = checkpoints / "000008"
     for name in ("config.json", "model.safetensors", "stats.json", "instructions.safetensors",
-                 "train_config.json"):
+                 "train_config.json", "dataset.json"):
         assert (step / name).is_file(), name
     state = step / "training_state"
     for name in ("state.json", "optimizer.safetensors", "optimizer.json", "scheduler.json",
@@ -149,6 +149,11 @@ def test_output_folder_layout(foam_run):
     assert json.loads((state / "state.json").read_text())["step"] == 8
     assert (out / "loss.png").stat().st_size > 0
     assert any((out / "tb").iterdir())
+    # Recorded at 48x64, trained at 32x40: evaluation renders at the recorded size by default.
+    from foam.evaluate import recorded_image_size
+
+    assert json.loads((step / "dataset.json").read_text())["image_size"] == [48, 64]
+    assert recorded_image_size(step) == (48, 64)
     assert not list(checkpoints.glob(".*")), "temporary folders left behind"
 
 

@@ -143,11 +143,14 @@ def cmd_train(args: argparse.Namespace) -> None:
     from foam.train import TrainConfig, train
 
     config = TrainConfig(policy=args.policy, data=args.data, out=args.out, preset=args.preset, steps=args.steps,
-                         batch_size=args.batch_size, lr=args.lr, log_every=args.log_every,
-                         save_every=args.save_every, seed=args.seed, num_workers=args.num_workers,
-                         mixed_precision=args.mixed_precision, resume=args.resume, wandb=args.wandb)
+                         batch_size=args.batch_size, gradient_accumulation_steps=args.grad_accum, lr=args.lr,
+                         backbone_lr=args.backbone_lr, schedule=args.schedule, warmup_steps=args.warmup_steps,
+                         grad_clip_norm=args.grad_clip_norm, log_every=args.log_every, save_every=args.save_every,
+                         eval_every=args.eval_every, seed=args.seed, val_fraction=args.val_fraction,
+                         num_workers=args.num_workers, mixed_precision=args.mixed_precision, resume=args.resume,
+                         wandb=args.wandb, cpu=args.cpu)
     result = train(config)
-    print(json.dumps(result.to_dict()) if args.json else f"wrote {result.checkpoint}")
+    print(json.dumps(result.to_dict()) if args.json else result.summary())
 
 
 def cmd_eval(args: argparse.Namespace) -> None:
@@ -244,14 +247,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="paper", choices=["paper", "cpu"])
     p.add_argument("--steps", type=int, default=10_000, help="total optimizer steps, counting before a resume")
     p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--grad-accum", type=int, default=1, help="micro-batches per optimizer step")
     p.add_argument("--lr", type=float, default=None, help="override the preset's learning rate")
+    p.add_argument("--backbone-lr", type=float, default=None, help="override the preset's image-backbone learning rate")
+    p.add_argument("--schedule", default="constant", choices=["constant", "cosine"])
+    p.add_argument("--warmup-steps", type=int, default=0, help="linear learning-rate warm-up")
+    p.add_argument("--grad-clip-norm", type=float, default=None, help="clip the global gradient norm (default: off)")
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--save-every", type=int, default=1000)
+    p.add_argument("--eval-every", type=int, default=500, help="steps between validation losses (0: last step only)")
+    p.add_argument("--val-fraction", type=float, default=0.1, help="share of each task's episodes held out")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--num-workers", type=int, default=1, help="DataLoader worker processes")
     p.add_argument("--mixed-precision", default="no", choices=["no", "bf16"])
     p.add_argument("--resume", action="store_true", help="continue OUT from checkpoints/last, exactly")
     p.add_argument("--wandb", action="store_true", help="also log to Weights & Biases (needs wandb)")
+    p.add_argument("--cpu", action="store_true", help="train on the CPU even where a GPU is visible")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_train)
 
@@ -263,7 +274,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--goal", default="oracle", choices=["oracle", "none", "recorded", "generated"])
     p.add_argument("--goal-source", default=None, help="episode file or folder for --goal recorded")
     p.add_argument("--max-steps", type=int, default=450)
-    p.add_argument("--render-size", type=parse_size, default=None, help="HxW the camera renders at")
+    p.add_argument("--render-size", type=parse_size, default=None, help="HxW the camera renders at (default: the size the training episodes were recorded at)")
     p.add_argument("--agg-range", type=int, default=100, help="temporal aggregation range r")
     p.add_argument("--agg-lambda", type=float, default=0.01, help="aggregation weight exp(-lambda*i)")
     p.add_argument("--query-every", type=int, default=1, help="query the policy every N steps")
@@ -290,7 +301,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         status = args.func(args)
-    except (UsageError, ValueError, FileNotFoundError, FileExistsError, RecordError) as error:
+    except (UsageError, ValueError, FileNotFoundError, FileExistsError, RecordError, ImportError) as error:
         print(f"foam {args.command}: error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import logging
 import math
 import multiprocessing
@@ -73,6 +74,20 @@ VIDEO_MIN_HEIGHT = 240
 
 
 # --- inputs ---------------------------------------------------------------------------------
+
+def recorded_image_size(checkpoint: Path) -> tuple[int, int] | None:
+    """The size the training episodes were recorded at (``dataset.json``), None if unknown.
+
+    Rendering at it and resizing as the dataset did shows the policy the frames it trained on.
+    """
+    from foam.train import DATASET_FILE
+
+    path = checkpoint / DATASET_FILE
+    if not path.is_file():
+        return None
+    height, width = json.loads(path.read_text())["image_size"]
+    return int(height), int(width)
+
 
 def resolve_checkpoint(path: str | Path) -> Path:
     """A checkpoint folder from itself or from a training folder (its ``checkpoints/last``).
@@ -173,7 +188,9 @@ class _Roller:
 
         from foam.policy.aggregation import TemporalAggregator
         from foam.policy.policy import FoamPolicy
+        from foam.runtime import keep_freed_memory
 
+        keep_freed_memory()
         self.settings = settings
         self.torch = torch
         self.device = torch.device(settings.device)
@@ -217,13 +234,21 @@ class _Roller:
         resized = resize_frames(frame[None], self.features.image_size)[0]
         return self.torch.from_numpy(resized).permute(2, 0, 1).float().div_(255.0)
 
+    def _autocast(self):
+        if self.settings.bf16:
+            return self.torch.autocast(self.device.type, dtype=self.torch.bfloat16)
+        return contextlib.nullcontext()
+
     def _episode_inputs(self, instruction: str, goal: np.ndarray | None) -> dict[str, Any]:
+        """What stays fixed for a rollout: the instruction embedding and the encoded goal."""
         inputs = {}
         if self.instructions is not None:
             embedding = np.asarray(self.instructions[instruction], dtype=np.float32)
             inputs["instruction_embedding"] = self.torch.from_numpy(embedding)[None].to(self.device)
         if self.uses_goal:
-            inputs["goal_image"] = self._pixels(goal)[None].to(self.device)
+            goal_batch = {**inputs, "goal_image": self._pixels(goal)[None].to(self.device)}
+            with self.torch.inference_mode(), self._autocast():
+                inputs["goal_tokens"] = self.policy.encode_goal(goal_batch)
         return inputs
 
     def predict(self, observation: dict[str, Any], inputs: dict[str, Any]) -> np.ndarray:
@@ -231,11 +256,11 @@ class _Roller:
         frames = observation["images"]
         images = torch.stack([self._pixels(frames[camera]) for camera in self.features.cameras])
         batch = {"images": images[None].to(self.device),
-                 "qpos": torch.from_numpy(observation["qpos"])[None].to(self.device), **inputs}
-        autocast = (torch.autocast(self.device.type, dtype=torch.bfloat16) if self.settings.bf16
-                    else contextlib.nullcontext())
-        with torch.inference_mode(), autocast:
-            chunk = self.policy.predict_chunk(batch)
+                 "qpos": torch.from_numpy(observation["qpos"])[None].to(self.device)}
+        if "instruction_embedding" in inputs:
+            batch["instruction_embedding"] = inputs["instruction_embedding"]
+        with torch.inference_mode(), self._autocast():
+            chunk = self.policy.predict_chunk(batch, goal_tokens=inputs.get("goal_tokens"))
         return chunk[0].cpu().numpy()
 
     def _frame(self, observation, goal, instruction: str, step: int, success: bool) -> np.ndarray:
@@ -459,8 +484,9 @@ def evaluate(
         disturbance: None, "distractor", "snatch" or an instance (``foam.sim.disturbance``).
         max_steps: the episode's step limit (450, as recorded).
         render_size: (H, W) the cameras render at before frames are resized to the policy's
-            input size; None renders at that size directly. Pass the data's recorded size to
-            reproduce the training frames' resizing exactly.
+            input size; None takes the size the training episodes were recorded at (the
+            checkpoint's dataset.json), so frames are resized exactly as in training, or the
+            policy's input size for checkpoints without that file.
         bf16: run the policy under bf16 autocast.
         device: torch device of the policy.
         threads: torch threads per worker.
@@ -477,6 +503,8 @@ def evaluate(
                          f"max_steps={max_steps}")
     checkpoint = resolve_checkpoint(checkpoint)
     config = PolicyConfig.from_json((checkpoint / "config.json").read_text())
+    if render_size is None:
+        render_size = recorded_image_size(checkpoint)
     specs = select_tasks(list(tasks))
     if not specs:
         raise ValueError("no tasks to evaluate")

@@ -9,7 +9,8 @@ The output folder (interfaces.md, "Training output folder")::
     DIR/tb/                        TensorBoard events
     DIR/loss.png                   every loss term over the run, written at the end
     DIR/checkpoints/<step>/        config.json, model.safetensors, stats.json (FoamPolicy),
-                                   instructions.safetensors (InstructionTable), train_config.json
+                                   instructions.safetensors (InstructionTable), train_config.json,
+                                   dataset.json (the episodes' recorded shapes, fps and tasks)
     DIR/checkpoints/<step>/training_state/
                                    state.json (step, sampler position, data split),
                                    optimizer.safetensors + optimizer.json, scheduler.json,
@@ -70,6 +71,7 @@ CHECKPOINTS_DIR = "checkpoints"
 LAST = "last"
 INSTRUCTIONS_FILE = "instructions.safetensors"
 TRAIN_CONFIG_FILE = "train_config.json"
+DATASET_FILE = "dataset.json"  # DatasetInfo: evaluation renders at the recorded image size
 TRAINING_STATE_DIR = "training_state"
 STATE_FILE = "state.json"
 OPTIMIZER_TENSORS = "optimizer.safetensors"
@@ -383,6 +385,7 @@ class _Run:
                 f"`foam record TASK --episodes N --out {config.data}`"
             )
         info = describe_episodes(files)
+        self.dataset_info = info
         self.policy_config = config.policy_config(info)
         if self.resume_from is not None:
             _check_same_policy(self.policy_config, self.resume_from)
@@ -625,6 +628,8 @@ class _Run:
             self.instruction_table.save(temp / INSTRUCTIONS_FILE)
             config_text = json.dumps(self.config.to_dict(), indent=2)
             (temp / TRAIN_CONFIG_FILE).write_text(config_text + "\n")
+            dataset_text = json.dumps(dataclasses.asdict(self.dataset_info), indent=2)
+            (temp / DATASET_FILE).write_text(dataset_text + "\n")
             _save_optimizer(self.optimizer, state_dir)
             (state_dir / SCHEDULER_FILE).write_text(json.dumps(self.scheduler.state_dict()) + "\n")
             consumed = (step - self.start_step) * self.samples_per_step

@@ -206,23 +206,74 @@ class PolicyCore(nn.Module):
         actions: torch.Tensor | None = None,
         action_pad: torch.Tensor | None = None,
         goal_index: torch.Tensor | None = None,
+        goal_tokens: torch.Tensor | None = None,
     ) -> CoreOutput:
         """images (B, n_cam, 3, H, W) in [0, 1]; qpos (B, state) and actions (B, k, action)
         normalised; instruction (B, 384); goal_image (B, 3, H, W) in [0, 1]; action_pad (B, k)
         True where padded; goal_index (B,) the goal-aligned query. Actions (training) switch
-        on the CVAE posterior; goal_index switches on the foresight prediction."""
+        on the CVAE posterior; goal_index switches on the foresight prediction. goal_tokens
+        (from ``encode_goal``) stand in for goal_image, so a rollout encodes its goal once."""
         c = self.config
         batch, n_cameras = images.shape[:2]
         language = self.language_proj(instruction) if c.uses_language else None
         film_params = self._film_params(language) if c.film_stages else None
 
-        observation_maps, goal_maps = self._encode_images(images, goal_image, film_params)
+        if goal_tokens is not None:
+            observation_maps = self._encode_observations(images, film_params)
+        else:
+            observation_maps, goal_maps = self._encode_images(images, goal_image, film_params)
+            if c.goal_image:
+                goal_tokens = self._goal_tokens(goal_maps)
         if c.trunk == "causal":
             camera_tokens = self.camera_pool(observation_maps).view(batch, n_cameras, -1)
             return self._forward_causal(camera_tokens, qpos, language)
         return self._forward_encoder_decoder(
-            observation_maps, goal_maps, qpos, language, actions, action_pad, goal_index
+            observation_maps, goal_tokens, qpos, language, actions, action_pad, goal_index
         )
+
+    def encode_goal(
+        self, goal_image: torch.Tensor, instruction: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """The goal's tokens (B, n_goal_tokens, d_model), for ``forward(goal_tokens=...)``.
+
+        A goal image is fixed for a whole rollout, so encoding it once saves a ResNet pass per
+        control step. In eval mode this equals what ``forward`` computes from ``goal_image``
+        (in training mode a shared batch-norm encoder sees other batch statistics).
+        """
+        c = self.config
+        if not c.goal_image:
+            raise ValueError(f"policy {c.policy!r} takes no goal image")
+        film_params = None
+        if c.goal_encoder == "shared" and c.film_stages:
+            film_params = self._film_params(self.language_proj(instruction))
+        return self._goal_tokens(self._goal_maps(goal_image, film_params))
+
+    def _goal_maps(
+        self, goal_image: torch.Tensor, film_params: list[FiLMParams] | None
+    ) -> torch.Tensor:
+        """The goal's feature map (B, C, h, w) in a pass of its own; FiLM only when shared."""
+        c = self.config
+        pixels = self.image_normalizer(goal_image)
+        if c.goal_encoder == "shared":
+            return self.obs_encoder(pixels, film_params)
+        with torch.set_grad_enabled(torch.is_grad_enabled() and c.goal_encoder != "frozen"):
+            return self.goal_encoder(pixels)
+
+    def _goal_tokens(self, goal_maps: torch.Tensor) -> torch.Tensor:
+        return self.input_proj(goal_maps).flatten(2).transpose(1, 2)
+
+    def _encode_observations(
+        self, images: torch.Tensor, film_params: list[FiLMParams] | None
+    ) -> torch.Tensor:
+        n_cameras = images.shape[1]
+        pixels = self.image_normalizer(images.flatten(0, 1))
+        if film_params is not None:
+            # Sample b's FiLM parameters for each of its cameras (rows are sample-major).
+            film_params = [
+                (gamma.repeat_interleave(n_cameras, 0), beta.repeat_interleave(n_cameras, 0))
+                for gamma, beta in film_params
+            ]
+        return self.obs_encoder(pixels, film_params)
 
     def _film_params(self, language: torch.Tensor) -> list[FiLMParams]:
         sizes = [2 * channels for channels in self.film_channels]
@@ -237,39 +288,26 @@ class PolicyCore(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Feature maps of the observations (B*n_cam, C, h, w) and the goal (B, C, h, w)."""
         c = self.config
-        batch, n_cameras = images.shape[:2]
-        pixels = self.image_normalizer(images.flatten(0, 1))
-        camera_film = None
-        if film_params is not None:
-            # Sample b's FiLM parameters for each of its cameras (rows are sample-major).
-            camera_film = [
-                (gamma.repeat_interleave(n_cameras, 0), beta.repeat_interleave(n_cameras, 0))
-                for gamma, beta in film_params
-            ]
         if not c.goal_image:
-            return self.obs_encoder(pixels, camera_film), None
+            return self._encode_observations(images, film_params), None
         if goal_image is None:
             raise ValueError(f"policy {c.policy!r} is goal-conditioned: it needs a goal_image")
-        goal_pixels = self.image_normalizer(goal_image)
-        if c.goal_encoder == "shared":
-            # One pass for both, each goal FiLM-conditioned on its own sample's instruction.
-            both_film = None
-            if film_params is not None:
-                both_film = [
-                    (torch.cat([camera_gamma, gamma]), torch.cat([camera_beta, beta]))
-                    for (camera_gamma, camera_beta), (gamma, beta) in zip(camera_film, film_params)
-                ]
-            maps = self.obs_encoder(torch.cat([pixels, goal_pixels]), both_film)
-            return maps[: batch * n_cameras], maps[batch * n_cameras :]
-        if c.goal_encoder == "frozen":
-            with torch.no_grad():
-                goal_maps = self.goal_encoder(goal_pixels)
-        else:
-            goal_maps = self.goal_encoder(goal_pixels)
-        return self.obs_encoder(pixels, camera_film), goal_maps
+        if c.goal_encoder != "shared":
+            return self._encode_observations(images, film_params), self._goal_maps(goal_image, None)
+        # One pass for both (one batch-norm batch), each goal FiLM-conditioned on its own
+        # sample's instruction.
+        batch, n_cameras = images.shape[:2]
+        frames = torch.cat([images.flatten(0, 1), goal_image])
+        both_film = None
+        if film_params is not None:
+            camera_rows = torch.arange(batch, device=images.device).repeat_interleave(n_cameras)
+            rows = torch.cat([camera_rows, torch.arange(batch, device=images.device)])
+            both_film = [(gamma[rows], beta[rows]) for gamma, beta in film_params]
+        maps = self.obs_encoder(self.image_normalizer(frames), both_film)
+        return maps[: batch * n_cameras], maps[batch * n_cameras :]
 
     def _forward_encoder_decoder(
-        self, observation_maps, goal_maps, qpos, language, actions, action_pad, goal_index
+        self, observation_maps, goal_tokens, qpos, language, actions, action_pad, goal_index
     ) -> CoreOutput:
         c = self.config
         batch, d = qpos.shape[0], c.d_model
@@ -297,9 +335,7 @@ class PolicyCore(nn.Module):
         obs_pos = sine_position_2d(h, n_cameras * w, d, obs.device)
         tokens = [torch.stack(vector_tokens, dim=1), obs_tokens]
         positions = [self.vector_token_pos, obs_pos]
-        goal_tokens = None
         if c.goal_image:
-            goal_tokens = self.input_proj(goal_maps).flatten(2).transpose(1, 2)
             tokens.append(goal_tokens)
             positions[1] = obs_pos + self.type_embed.weight[OBSERVATION_TYPE]
             goal_pos = sine_position_2d(h, w, d, obs.device)

@@ -17,6 +17,7 @@ weights, frozen goal encoder included) and stats.json (normalisation statistics)
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 from collections.abc import Mapping, Sequence
@@ -194,32 +195,66 @@ class FoamPolicy(nn.Module):
     # Inference --------------------------------------------------------------------------
 
     @torch.no_grad()
-    def predict_chunk(self, batch: Mapping[str, torch.Tensor]) -> torch.Tensor:
+    def predict_chunk(
+        self, batch: Mapping[str, torch.Tensor], goal_tokens: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """The next k actions, raw units, (B, k, action_dim) float32; z = 0 and no dropout.
 
-        Temporal aggregation over successive chunks is ``foam.policy.aggregation``'s job.
+        ``goal_tokens`` from :meth:`encode_goal` replace ``batch["goal_image"]``: a rollout
+        encodes its goal once instead of at every query. Temporal aggregation over successive
+        chunks is ``foam.policy.aggregation``'s job.
         """
-        self._check_batch(batch, training=False)
-        was_training = self.training
-        self.eval()
-        try:
+        self._check_batch(batch, training=False, goal_encoded=goal_tokens is not None)
+        with self._evaluating():
             output = self.core(
                 images=batch["images"],
                 qpos=self.normalize_qpos(batch["qpos"]),
                 instruction=batch.get("instruction_embedding"),
-                goal_image=batch.get("goal_image"),
+                goal_image=None if goal_tokens is not None else batch.get("goal_image"),
+                goal_tokens=goal_tokens,
             )
-        finally:
-            self.train(was_training)
         return self.unnormalize_action(output.actions.float())
 
-    def _check_batch(self, batch: Mapping[str, torch.Tensor], training: bool) -> None:
-        """Shapes against the config, so a wrong camera list or image size fails by name."""
+    @torch.no_grad()
+    def encode_goal(self, batch: Mapping[str, torch.Tensor]) -> torch.Tensor | None:
+        """The goal tokens of ``batch["goal_image"]`` (and its instruction, which FiLM uses
+        where the goal shares the observation encoder); None for a policy without goals."""
+        if not self.config.goal_image:
+            return None
+        if "goal_image" not in batch:
+            raise KeyError(f"policy {self.config.policy!r} needs batch['goal_image'] to encode")
+        self._check_batch(batch, training=False, check=("goal_image", "instruction_embedding"))
+        with self._evaluating():
+            return self.core.encode_goal(batch["goal_image"], batch.get("instruction_embedding"))
+
+    @contextlib.contextmanager
+    def _evaluating(self):
+        # Switching modes walks every module (~1 ms at the paper preset): only when needed.
+        was_training = self.training
+        if was_training:
+            self.eval()
+        try:
+            yield
+        finally:
+            if was_training:
+                self.train()
+
+    def _check_batch(
+        self,
+        batch: Mapping[str, torch.Tensor],
+        training: bool,
+        goal_encoded: bool = False,
+        check: tuple[str, ...] | None = None,
+    ) -> None:
+        """Shapes against the config, so a wrong camera list or image size fails by name.
+
+        ``check`` limits the test to those keys."""
         c, f = self.config, self.config.features
         h, w = f.image_size
-        b = batch["qpos"].shape[0] if "qpos" in batch else None
+        sized = batch.get("qpos", batch.get("goal_image"))
+        b = sized.shape[0] if sized is not None else None
         expected = {"images": (b, len(f.cameras), 3, h, w), "qpos": (b, f.state_dim)}
-        if c.goal_image:
+        if c.goal_image and not goal_encoded:
             expected["goal_image"] = (b, 3, h, w)
         if c.uses_language:
             expected["instruction_embedding"] = (b, LANGUAGE_EMBEDDING_DIM)
@@ -228,6 +263,8 @@ class FoamPolicy(nn.Module):
             expected["action_pad"] = (b, f.chunk_size)
             if c.foresight:
                 expected["goal_index"] = (b,)
+        if check is not None:
+            expected = {key: shape for key, shape in expected.items() if key in check}
         for key, shape in expected.items():
             if key not in batch:
                 raise KeyError(
