@@ -49,6 +49,8 @@ def test_train_flags_reach_the_config(monkeypatch, capsys, tmp_path):
     seen = []
 
     class Result:
+        process_index = 0
+
         def summary(self):
             return "trained it"
 

@@ -265,3 +265,50 @@ def test_config_json_round_trip():
     assert back == config and back.data == "d"
     with pytest.raises(ValueError, match="unknown TrainConfig fields"):
         TrainConfig.from_dict({**config.to_dict(), "epochs": 3})
+
+
+DDP_SCRIPT = """
+import sys
+sys.path.insert(0, {tests!r})
+from test_train import fake_table, tiny_overrides
+from foam.train import TrainConfig, train
+
+out, steps, resume = sys.argv[1], int(sys.argv[2]), sys.argv[3] == "resume"
+config = TrainConfig(policy="foam", data={data!r}, out=out, steps=steps, batch_size=2, log_every=1,
+                     save_every=2, eval_every=0, num_workers=0, cpu=True, resume=resume,
+                     policy_overrides=tiny_overrides("foam"))
+result = train(config, instruction_table=fake_table())
+print("world", result.process_index, flush=True)
+"""
+
+
+@pytest.mark.timeout(300)
+def test_two_process_cpu_ddp_trains_and_resumes_exactly(data_dir, tmp_path):
+    """torchrun with two CPU processes (gloo DDP through accelerate): both ranks save their RNG,
+    and 4 steps straight equal 2 + resume + 2 to the last bit."""
+    import os
+    import subprocess
+    import sys
+
+    script = tmp_path / "ddp_train.py"
+    script.write_text(DDP_SCRIPT.format(tests=str(Path(__file__).parent), data=str(data_dir)))
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+
+    def launch(out: Path, steps: int, mode: str = "fresh") -> None:
+        command = [sys.executable, "-m", "torch.distributed.run", "--standalone",
+                   "--nproc_per_node", "2", str(script), str(out), str(steps), mode]
+        run = subprocess.run(command, env=env, capture_output=True, text=True, timeout=240)
+        assert run.returncode == 0, run.stderr[-3000:]
+        assert sorted(line for line in run.stdout.splitlines() if line.startswith("world")) == [
+            "world 0", "world 1"]
+
+    launch(tmp_path / "straight", 4)
+    launch(tmp_path / "resumed", 2)
+    state = tmp_path / "resumed" / "checkpoints" / "000002" / "training_state"
+    assert json.loads((state / "state.json").read_text())["world_size"] == 2
+    assert (state / "rng_state_1.json").is_file()
+    launch(tmp_path / "resumed", 4, "resume")
+    straight = load_file(tmp_path / "straight" / "checkpoints" / "000004" / "model.safetensors")
+    resumed = load_file(tmp_path / "resumed" / "checkpoints" / "000004" / "model.safetensors")
+    assert straight.keys() == resumed.keys()
+    assert all(torch.equal(straight[key], resumed[key]) for key in straight)

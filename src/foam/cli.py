@@ -150,7 +150,8 @@ def cmd_train(args: argparse.Namespace) -> None:
                          num_workers=args.num_workers, mixed_precision=args.mixed_precision, resume=args.resume,
                          wandb=args.wandb, cpu=args.cpu)
     result = train(config)
-    print(json.dumps(result.to_dict()) if args.json else result.summary())
+    if result.process_index == 0:  # one report per DDP run
+        print(json.dumps(result.to_dict()) if args.json else result.summary())
 
 
 def cmd_eval(args: argparse.Namespace) -> None:

@@ -244,6 +244,7 @@ class TrainResult:
     seconds: float
     trainable_params: int
     inference_params: int
+    process_index: int = 0  # this process's rank; only rank 0 reports under DDP
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -527,6 +528,7 @@ class _Run:
             samples_per_s=totals.samples_per_s,
             data_time_fraction=totals.data_time_fraction,
             seconds=time.perf_counter() - started,
+            process_index=self.accelerator.process_index,
             **self.params,
         )
 
@@ -815,7 +817,9 @@ def _load_optimizer(
 ) -> None:
     saved = json.loads((directory / OPTIMIZER_FILE).read_text())
     state: dict[int, dict[str, Any]] = {}
-    flat = {**load_file(directory / OPTIMIZER_TENSORS, device=str(device)), **saved["scalars"]}
+    # safetensors names CPUs "cpu" only; accelerate's multi-process CPU device is "cpu:0".
+    where = "cpu" if device.type == "cpu" else str(device)
+    flat = {**load_file(directory / OPTIMIZER_TENSORS, device=where), **saved["scalars"]}
     for name, value in flat.items():
         index, key = name.split(".", 1)
         state.setdefault(int(index), {})[key] = value
