@@ -376,6 +376,12 @@ def test_frozen_goal_encoder_loads_weights_from_a_path_and_never_trains(tmp_path
     loss, _ = policy(batch)
     loss.backward()
     assert all(p.grad is None for p in core.goal_encoder.parameters())
+    # Encoding the goal once per rollout gives the actions the goal image gives.
+    inputs = inference_batch(batch)
+    goal_tokens = policy.encode_goal(inputs)
+    assert not goal_tokens.requires_grad
+    found = policy.predict_chunk(inputs, goal_tokens=goal_tokens)
+    assert torch.allclose(found, policy.predict_chunk(inputs), atol=1e-5)
 
 
 def test_missing_imagenet_weights_give_one_notice_not_a_crash(tmp_path, monkeypatch, caplog):
