@@ -3,7 +3,8 @@
     .venv/bin/python benchmarks/policy_latency.py [--policy foam] [--steps 20] [--threads 2]
 
 For the policy at the ``cpu`` preset and at the ``paper`` preset (480x640, k = 450), in fp32
-and under bf16 autocast, times what ``foam eval`` does each control step with query_every = 1:
+and under bf16 autocast (weights cast once, as ``foam eval --bf16`` does), times what
+``foam eval`` does each control step with query_every = 1:
 ``predict_chunk`` on one observation with the goal encoded once per rollout
 (``encode_goal``, timed apart as ``*_goal_encoding_ms``), then ``TemporalAggregator.add`` and
 ``.action``. Each figure is the median over ``--steps`` steps after ``--warmup`` steps. The
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import copy
 import json
 import platform
 import statistics
@@ -152,10 +154,12 @@ def main() -> None:
         result[f"{preset}_target_ms"] = TARGET_MS.get(preset)
         for precision in args.precisions.split(","):
             bf16 = precision == "bf16"
-            times, goal_ms = control_step_ms(model, bf16, args.steps, args.warmup)
+            # As foam eval --bf16 does; the fp32 model stays as it is for the other precision.
+            runner = copy.deepcopy(model).cast_matmul_weights() if bf16 else model
+            times, goal_ms = control_step_ms(runner, bf16, args.steps, args.warmup)
             result[f"{preset}_{precision}_ms"] = round(statistics.median(times), 2)
             result[f"{preset}_{precision}_goal_encoding_ms"] = round(goal_ms, 2)
-            result[f"{preset}_{precision}_parts_ms"] = part_ms(model, bf16, args.profile_passes)
+            result[f"{preset}_{precision}_parts_ms"] = part_ms(runner, bf16, args.profile_passes)
     print(json.dumps(result))
 
 

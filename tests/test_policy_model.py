@@ -346,6 +346,21 @@ def test_bf16_autocast_trains_and_stays_close_to_fp32(name):
     assert torch.allclose(chunk, policy.predict_chunk(inference_batch(batch)), atol=0.1 * 2.0)
 
 
+@pytest.mark.parametrize("name", POLICIES)
+def test_weights_cast_once_give_the_actions_autocast_gives(name):
+    policy, batch = build(name)
+    policy.eval()
+    inputs = inference_batch(batch)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        expected = policy.predict_chunk(inputs)
+        policy.cast_matmul_weights(torch.bfloat16)
+        found = policy.predict_chunk(inputs)
+    linears = [m for m in policy.core.modules() if isinstance(m, torch.nn.Linear)]
+    assert all(m.weight.dtype == torch.bfloat16 for m in linears)
+    assert policy.normalize_qpos(batch["qpos"]).dtype == torch.float32
+    assert torch.equal(found, expected)
+
+
 def test_parameter_groups_split_the_backbone_from_the_rest():
     policy, _ = build("foam", goal_encoder="trainable", backbone_lr=1e-6)
     main, backbone = policy.parameter_groups()

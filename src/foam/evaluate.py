@@ -195,6 +195,8 @@ class _Roller:
         self.torch = torch
         self.device = torch.device(settings.device)
         self.policy = FoamPolicy.from_pretrained(settings.checkpoint, device=self.device).eval()
+        if settings.bf16:
+            self.policy.cast_matmul_weights(torch.bfloat16)  # same actions, no per-query casts
         config = self.policy.config
         self.features = config.features
         self.render_size = settings.render_size or self.features.image_size

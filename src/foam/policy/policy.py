@@ -227,6 +227,25 @@ class FoamPolicy(nn.Module):
         with self._evaluating():
             return self.core.encode_goal(batch["goal_image"], batch.get("instruction_embedding"))
 
+    def cast_matmul_weights(self, dtype: torch.dtype = torch.bfloat16) -> FoamPolicy:
+        """Store, once, the weights autocast would cast to ``dtype`` at every call.
+
+        For inference under ``torch.autocast(..., dtype=dtype)`` only: the Linear, Conv2d and
+        attention-projection weights and biases are what autocast casts before each matmul or
+        convolution, so casting them ahead gives the same numbers without re-casting 86 M
+        weights per query (35 of 205 ms at the paper preset on CPU). Everything else (norms,
+        embeddings, statistics) stays float32. Not for training: the float32 weights are gone.
+        """
+        from foam.policy.attention import MultiheadAttention
+
+        for module in self.core.modules():
+            if isinstance(module, (nn.Linear, nn.Conv2d)):
+                module.to(dtype)
+            elif isinstance(module, MultiheadAttention):
+                module.in_proj_weight.data = module.in_proj_weight.data.to(dtype)
+                module.in_proj_bias.data = module.in_proj_bias.data.to(dtype)
+        return self
+
     @contextlib.contextmanager
     def _evaluating(self):
         # Switching modes walks every module (~1 ms at the paper preset): only when needed.
