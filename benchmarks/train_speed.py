@@ -4,8 +4,9 @@
         [--cases paper:no,paper:bf16,cpu:no,cpu:bf16] [--cpu-batch 32] [--loop-steps 40]
 
 Each case runs in a fresh process, since peak RSS (getrusage ru_maxrss) is per process: the
-policy, its AdamW (``train.make_optimizer``) and accelerate's autocast as ``train()`` sets them
-up, on synthetic tensors (the paper preset: batch 2, 480x640, k = 450). samples/s is the batch
+policy, its AdamW (``train.make_optimizer``, stepping in backward where ``train()`` would:
+``step_in_backward`` in the output) and accelerate's autocast as ``train()`` sets them up, on
+synthetic tensors (the paper preset: batch 2, 480x640, k = 450). samples/s is the batch
 over the median of ``--steps`` timed optimizer steps after ``--warmup`` untimed ones.
 
 A last case runs ``train()`` itself at the cpu preset on synthetic episodes (96x128) with 0 and
@@ -32,8 +33,11 @@ PAPER_BATCH = 2
 GIB = 2**30
 
 
-def run_case(preset: str, precision: str, batch_size: int, steps: int, warmup: int) -> dict:
-    """One case in this process: build, warm up, time ``steps`` optimizer steps."""
+def run_case(preset: str, precision: str, batch_size: int, steps: int, warmup: int,
+             in_backward: bool | None = None) -> dict:
+    """One case in this process: build, warm up, time ``steps`` optimizer steps.
+
+    ``in_backward``: TrainConfig.step_in_backward (None = train()'s automatic choice)."""
     import torch
     import torch.nn.functional as F
     from accelerate import Accelerator
@@ -41,7 +45,7 @@ def run_case(preset: str, precision: str, batch_size: int, steps: int, warmup: i
     from foam.policy.config import PolicyConfig
     from foam.policy.policy import FoamPolicy, NormalizationStats
     from foam.runtime import keep_freed_memory
-    from foam.train import make_optimizer
+    from foam.train import TrainConfig, make_optimizer, step_in_backward, wants_step_in_backward
 
     keep_freed_memory()  # as train() does
     accelerator = Accelerator(mixed_precision=precision, cpu=True)
@@ -50,6 +54,11 @@ def run_case(preset: str, precision: str, batch_size: int, steps: int, warmup: i
     torch.manual_seed(0)
     policy = FoamPolicy(config, NormalizationStats.identity(features), load_backbone_weights=False)
     model, optimizer = accelerator.prepare(policy, make_optimizer(policy))
+    run = TrainConfig(policy="foam", data="-", out="-", preset=preset, batch_size=batch_size,
+                      mixed_precision=precision, step_in_backward=in_backward)
+    fused = wants_step_in_backward(run, policy, processes=1)
+    if fused:
+        step_in_backward(optimizer.optimizer)
     k = features.chunk_size
     batch = {
         "images": torch.rand(batch_size, len(features.cameras), 3, *features.image_size),
@@ -73,6 +82,7 @@ def run_case(preset: str, precision: str, batch_size: int, steps: int, warmup: i
     return {
         "preset": preset,
         "mixed_precision": precision,
+        "step_in_backward": fused,
         "batch_size": batch_size,
         "image_size": list(features.image_size),
         "chunk_size": k,
@@ -138,7 +148,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--steps", type=int, default=3, help="timed steps per case")
     parser.add_argument("--warmup", type=int, default=2)
-    parser.add_argument("--cases", default=",".join(CASES), help="preset:precision, comma-separated")
+    parser.add_argument("--cases", default=",".join(CASES), help="preset:precision[:fused|:plain] (step in backward forced on or off; "
+                        "default: as train() chooses), comma-separated")
     parser.add_argument("--cpu-batch", type=int, default=32, help="batch of the cpu-preset cases")
     parser.add_argument("--loop-steps", type=int, default=40, help="0 skips the train() case")
     parser.add_argument("--case", help=argparse.SUPPRESS)  # one case, in a child process
@@ -152,9 +163,11 @@ def main() -> None:
         if args.loop:
             print(json.dumps(run_loop(args.loop_steps, args.cpu_batch)))
         else:
-            preset, precision = args.case.split(":")
+            preset, precision, *mode = args.case.split(":")
+            in_backward = {"": None, "fused": True, "plain": False}[mode[0] if mode else ""]
             batch = PAPER_BATCH if preset == "paper" else args.cpu_batch
-            print(json.dumps(run_case(preset, precision, batch, args.steps, args.warmup)))
+            print(json.dumps(run_case(preset, precision, batch, args.steps, args.warmup,
+                                      in_backward)))
         return
 
     # Other jobs on a shared machine slow every case; the load averages say how much.

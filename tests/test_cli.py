@@ -64,7 +64,13 @@ def test_train_flags_reach_the_config(monkeypatch, capsys, tmp_path):
     assert (config.gradient_accumulation_steps, config.backbone_lr, config.schedule) == (2, 3e-6, "cosine")
     assert (config.warmup_steps, config.grad_clip_norm, config.eval_every) == (5, 1.5, 10)
     assert (config.val_fraction, config.cpu, config.mixed_precision, config.steps) == (0.2, True, "bf16", 30)
+    assert config.step_in_backward is None
     assert capsys.readouterr().out.strip() == "trained it"
+    argv[argv.index("--grad-accum") + 1] = "1"
+    argv.remove("--grad-clip-norm")
+    argv.remove("1.5")
+    assert main([*argv, "--no-step-in-backward"]) == 0 and seen[1].step_in_backward is False
+    assert main([*argv, "--step-in-backward"]) == 0 and seen[2].step_in_backward is True
 
 
 def test_missing_optional_dependency_is_one_line(monkeypatch, capsys, tmp_path):

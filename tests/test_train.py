@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import json
 from pathlib import Path
 
@@ -15,7 +17,15 @@ from foam.data.synthetic import synthetic_episode
 from foam.policy.config import POLICIES, PolicyConfig
 from foam.policy.language import InstructionTable
 from foam.policy.policy import FoamPolicy
-from foam.train import ResumeMismatchError, TrainConfig, plot_losses, read_log, train
+from foam.train import (
+    ResumeMismatchError,
+    TrainConfig,
+    plot_losses,
+    read_log,
+    step_in_backward,
+    train,
+    wants_step_in_backward,
+)
 
 torch.set_num_threads(1)
 
@@ -118,6 +128,49 @@ def test_n_steps_straight_equal_half_then_resume_to_the_last_bit(data_dir, tmp_p
     train_losses = [(r["step"], r["loss"]) for r in read_log(straight / "train_log.jsonl")]
     split_losses = [(r["step"], r["loss"]) for r in read_log(split / "train_log.jsonl")]
     assert split_losses == train_losses
+
+
+def test_step_in_backward_gives_the_same_weights_and_resumes_exactly(data_dir, tmp_path):
+    plain = tmp_path / "plain"
+    run(data_dir, plain, eval_every=0, step_in_backward=False)
+    fused = tmp_path / "fused"
+    run(data_dir, fused, steps=4, eval_every=0, step_in_backward=True)
+    result = run(data_dir, fused, steps=8, resume=True, eval_every=0, step_in_backward=True)
+    assert result.step_in_backward
+    expected, found = weights(plain), weights(fused)
+    assert all(torch.equal(expected[key], found[key]) for key in expected)
+
+
+def test_step_in_backward_updates_each_parameter_during_backward():
+    torch.manual_seed(0)
+    model = torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.ReLU(), torch.nn.Linear(8, 3))
+    twin = copy.deepcopy(model)
+    x = torch.randn(5, 4)
+    plain = torch.optim.AdamW(model.parameters(), lr=0.1, fused=True)
+    model(x).square().sum().backward()
+    plain.step()
+    fused = torch.optim.AdamW(twin.parameters(), lr=0.1, fused=True)
+    handles = step_in_backward(fused)
+    twin(x).square().sum().backward()
+    assert all(p.grad is None for p in twin.parameters())
+    assert all(torch.equal(a, b) for a, b in zip(model.parameters(), twin.parameters()))
+    for handle in handles:
+        handle.remove()
+
+
+def test_step_in_backward_is_chosen_for_large_gradients_where_allowed():
+    config = TrainConfig(policy="foam", data="d", out="o")
+    small = torch.nn.Linear(8, 8)
+    large = torch.nn.Linear(8192, 8192, device="meta")  # 256 MiB of float32 gradients
+    assert not wants_step_in_backward(config, small, processes=1)
+    assert wants_step_in_backward(config, large, processes=1)
+    assert not wants_step_in_backward(config, large, processes=2)
+    clipped = dataclasses.replace(config, grad_clip_norm=1.0)
+    assert not wants_step_in_backward(clipped, large, processes=1)
+    forced = dataclasses.replace(config, step_in_backward=True)
+    assert wants_step_in_backward(forced, small, processes=1)
+    with pytest.raises(ValueError, match="step_in_backward=True cannot run on 2 processes"):
+        wants_step_in_backward(forced, small, processes=2)
 
 
 def test_train_log_has_the_documented_fields(foam_run):
@@ -251,6 +304,8 @@ def test_plot_covers_every_loss_term(foam_run, tmp_path):
         ({"lr": 0.0}, "lr"),
         ({"policy_overrides": {"widht": 3}}, "widht"),
         ({"policy_overrides": {"features": {"size": 3}}}, "features"),
+        ({"step_in_backward": True, "gradient_accumulation_steps": 2}, "step_in_backward"),
+        ({"step_in_backward": True, "grad_clip_norm": 1.0}, "step_in_backward"),
     ],
 )
 def test_config_rejects_bad_values_by_name(changes, named):

@@ -145,7 +145,8 @@ def cmd_train(args: argparse.Namespace) -> None:
     config = TrainConfig(policy=args.policy, data=args.data, out=args.out, preset=args.preset, steps=args.steps,
                          batch_size=args.batch_size, gradient_accumulation_steps=args.grad_accum, lr=args.lr,
                          backbone_lr=args.backbone_lr, schedule=args.schedule, warmup_steps=args.warmup_steps,
-                         grad_clip_norm=args.grad_clip_norm, log_every=args.log_every, save_every=args.save_every,
+                         grad_clip_norm=args.grad_clip_norm, step_in_backward=args.step_in_backward,
+                         log_every=args.log_every, save_every=args.save_every,
                          eval_every=args.eval_every, seed=args.seed, val_fraction=args.val_fraction,
                          num_workers=args.num_workers, mixed_precision=args.mixed_precision, resume=args.resume,
                          wandb=args.wandb, cpu=args.cpu)
@@ -254,6 +255,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--schedule", default="constant", choices=["constant", "cosine"])
     p.add_argument("--warmup-steps", type=int, default=0, help="linear learning-rate warm-up")
     p.add_argument("--grad-clip-norm", type=float, default=None, help="clip the global gradient norm (default: off)")
+    p.add_argument("--step-in-backward", action=argparse.BooleanOptionalAction, default=None,
+                   help="update each parameter once its gradient is complete (less memory; default: "
+                        "when gradients take >= 256 MiB and there is one process, no accumulation "
+                        "and no clipping)")
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--save-every", type=int, default=1000)
     p.add_argument("--eval-every", type=int, default=500, help="steps between validation losses (0: last step only)")

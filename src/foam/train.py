@@ -113,6 +113,10 @@ class TrainConfig:
             resuming with another ``steps`` stretches the rest of the decay.
         warmup_steps: linear warm-up from 0 over this many steps (0 = none).
         grad_clip_norm: clip the global gradient norm to this (None = no clipping, as ACT).
+        step_in_backward: update each parameter as soon as its gradient is complete and free
+            that gradient (:func:`step_in_backward`); the same weights, less memory. None =
+            where the gradients would take >= 256 MiB (the paper preset) and the run allows it:
+            one process, no gradient accumulation, no clipping.
         log_every: steps between train_log.jsonl records (averages over those steps).
         save_every: steps between checkpoints; the last step is always saved.
         eval_every: steps between validation losses (0 = only at the last step).
@@ -141,6 +145,7 @@ class TrainConfig:
     schedule: str = "constant"
     warmup_steps: int = 0
     grad_clip_norm: float | None = None
+    step_in_backward: bool | None = None
     log_every: int = 10
     save_every: int = 1000
     eval_every: int = 500
@@ -180,6 +185,11 @@ class TrainConfig:
             value = getattr(self, name)
             if value is not None and not value > 0:
                 raise ValueError(f"{name}={value!r} is invalid: need a value > 0 (or None)")
+        if self.step_in_backward and (self.gradient_accumulation_steps > 1
+                                      or self.grad_clip_norm is not None):
+            raise ValueError("step_in_backward=True needs every gradient only once: it cannot "
+                             "be combined with gradient_accumulation_steps > 1 or "
+                             "grad_clip_norm; drop one of them")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"val_fraction={self.val_fraction!r} is invalid: need 0 <= it < 1")
         self._check_overrides()
@@ -245,6 +255,7 @@ class TrainResult:
     trainable_params: int
     inference_params: int
     process_index: int = 0  # this process's rank; only rank 0 reports under DDP
+    step_in_backward: bool = False  # parameters were updated during backward
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -280,6 +291,45 @@ def make_optimizer(policy: FoamPolicy) -> torch.optim.AdamW:
     # The fused kernel updates all parameters in one pass; the default per-tensor loop took
     # 12% of a paper-preset CPU step.
     return torch.optim.AdamW(policy.parameter_groups(), fused=True)
+
+
+# Below this much gradient memory the per-parameter updates cost more time (~6% at the cpu
+# preset) than the memory they save is worth.
+STEP_IN_BACKWARD_MIN_BYTES = 256 * 2**20
+
+
+def step_in_backward(optimizer: torch.optim.Optimizer) -> list:
+    """Make ``loss.backward()`` update each parameter as soon as its gradient is complete, and
+    free that gradient; returns the hook handles.
+
+    PyTorch's optimizer step in backward: a training step then never holds every gradient at
+    once next to the backward pass's activations (at the paper preset 0.61 GiB, and its peak
+    drops from 4.2 to 3.7 GiB with the blocked foresight head). Each update is the one
+    ``optimizer.step()`` would make, since AdamW's arithmetic is per tensor, so the weights are
+    bit-identical; ``optimizer.step()`` after backward finds nothing left to do. Only valid
+    where nothing needs all gradients together: no accumulation, no clipping, no DDP.
+    """
+
+    def update(parameter: torch.Tensor) -> None:
+        optimizer.step()  # the only gradient present is this parameter's
+        parameter.grad = None
+
+    return [parameter.register_post_accumulate_grad_hook(update)
+            for group in optimizer.param_groups for parameter in group["params"]]
+
+
+def wants_step_in_backward(config: TrainConfig, policy: FoamPolicy, processes: int) -> bool:
+    """Whether ``config`` trains ``policy`` with :func:`step_in_backward`."""
+    allowed = (processes == 1 and config.gradient_accumulation_steps == 1
+               and config.grad_clip_norm is None)
+    if config.step_in_backward is None:
+        trainable = sum(p.numel() * p.element_size() for p in policy.parameters()
+                        if p.requires_grad)
+        return allowed and trainable >= STEP_IN_BACKWARD_MIN_BYTES
+    if config.step_in_backward and not allowed:
+        raise ValueError(f"step_in_backward=True cannot run on {processes} processes, whose "
+                         f"gradients DDP reduces together; leave it unset (auto) or False")
+    return config.step_in_backward
 
 
 def make_scheduler(optimizer: torch.optim.Optimizer, config: TrainConfig):
@@ -425,6 +475,9 @@ class _Run:
         # The scheduler stays unprepared: accelerate would step it once per process.
         self.model, self.optimizer = accelerator.prepare(policy, optimizer)
         self.policy: FoamPolicy = accelerator.unwrap_model(self.model)
+        self.steps_in_backward = wants_step_in_backward(config, policy, accelerator.num_processes)
+        if self.steps_in_backward:
+            step_in_backward(optimizer)
 
         self.stream = ResumableSampler(len(self.train_set), seed=config.seed)
         self.start_step = 0
@@ -529,6 +582,7 @@ class _Run:
             data_time_fraction=totals.data_time_fraction,
             seconds=time.perf_counter() - started,
             process_index=self.accelerator.process_index,
+            step_in_backward=self.steps_in_backward,
             **self.params,
         )
 

@@ -35,7 +35,7 @@ from foam.policy.vision import (
     load_imagenet_weights,
     notice_once,
 )
-from foam.policy.wide_linear import wide_linear
+from foam.policy.wide_linear import WideLinear
 
 OBSERVATION_TYPE, GOAL_TYPE = 0, 1
 
@@ -142,7 +142,7 @@ class PolicyCore(nn.Module):
         self.queries = nn.Embedding(c.features.chunk_size, c.d_model)
         self.action_head = nn.Linear(c.d_model, c.features.action_dim)
         if c.foresight:
-            self.foresight_head = nn.Linear(c.d_model, self.n_goal_tokens * c.d_model)
+            self.foresight_head = WideLinear(c.d_model, self.n_goal_tokens * c.d_model)
 
     def _build_causal(self):
         c = self.config
@@ -362,8 +362,7 @@ class PolicyCore(nn.Module):
             # weight (78 M at the paper preset) are bound by reading that weight, and casting
             # it to bf16 and its gradient back each step cost more than the product itself.
             with torch.autocast(selected.device.type, enabled=False):
-                head = self.foresight_head
-                foresight = wide_linear(selected.float(), head.weight, head.bias)
+                foresight = self.foresight_head(selected.float())
             output.foresight = foresight.view(batch, self.n_goal_tokens, d)
             output.foresight_target = goal_tokens
         return output
