@@ -82,7 +82,7 @@ SCHEDULES = ("constant", "cosine")
 # Fields that steer a run without changing what it computes: they may differ on resume.
 RUN_CONTROL_FIELDS = frozenset(
     {"data", "out", "steps", "resume", "log_every", "save_every", "eval_every", "val_batches",
-     "num_workers", "wandb", "cpu"}
+     "num_workers", "wandb", "cpu", "step_in_backward"}
 )
 
 
