@@ -51,7 +51,7 @@ from torch.utils.data import DataLoader, Sampler, default_collate
 from foam.data.dataset import EpisodeDataset, ResumableSampler, default_cache_dir, split_episodes
 from foam.data.episode import DatasetInfo, describe_episodes, episode_files, read_info
 from foam.data.stats import load_or_compute_stats
-from foam.policy.config import POLICIES, PRESETS, PolicyConfig, PolicyFeatures
+from foam.policy.config import POLICIES, PRESETS, PolicyConfig, PolicyFeatures, from_mapping
 from foam.policy.language import InstructionTable
 from foam.policy.policy import (
     CONFIG_FILE,
@@ -225,11 +225,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> TrainConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"unknown TrainConfig fields {unknown}; known: {sorted(known)}")
-        return cls(**data)
+        return from_mapping(cls, data)
 
 
 @dataclass(frozen=True)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from dataclasses import dataclass, field
+from collections.abc import Mapping
 from typing import Any
 
 POLICIES = ("foam", "foam_no_fa", "gimg_act", "mt_act", "baku")
@@ -31,7 +32,8 @@ def _fail(name: str, value: Any, allowed: str) -> None:
     raise ValueError(f"{name}={value!r} is invalid: {allowed}")
 
 
-def _from_mapping(cls, data: dict[str, Any]):
+def from_mapping(cls, data: Mapping[str, Any]):
+    """``cls(**data)`` for a dataclass, refusing unknown fields by name."""
     known = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - known)
     if unknown:
@@ -181,7 +183,7 @@ class PolicyConfig:
 
     def __post_init__(self):
         if isinstance(self.features, dict):
-            object.__setattr__(self, "features", _from_mapping(PolicyFeatures, self.features))
+            object.__setattr__(self, "features", from_mapping(PolicyFeatures, self.features))
         object.__setattr__(self, "film_stages", tuple(self.film_stages))
         if self.policy not in POLICIES:
             _fail("policy", self.policy, f"known policies: {', '.join(POLICIES)}")
@@ -276,7 +278,7 @@ class PolicyConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
-        return _from_mapping(cls, dict(data))
+        return from_mapping(cls, dict(data))
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2)
