@@ -139,6 +139,31 @@ def cmd_policy_info(args: argparse.Namespace) -> None:
           f"{info['inference_params'] / 1e6:.2f} M at inference")
 
 
+def parse_overrides(items: list[str]) -> dict:
+    """``["image_shift=4", "features.crop=[0.2,0.1,0.6,0.8]"]`` -> PolicyConfig overrides.
+
+    Values are JSON (numbers, true/false, lists, null); anything that is not JSON is a string.
+    ``features.X`` sets a PolicyFeatures field.
+    """
+    overrides: dict = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise UsageError(f"--set {item!r} is not KEY=VALUE, e.g. --set image_shift=4")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        target = overrides
+        *parents, name = key.split(".")
+        if parents not in ([], ["features"]):
+            raise UsageError(f"--set {item!r}: only PolicyConfig fields and features.FIELD can be set")
+        for parent in parents:
+            target = target.setdefault(parent, {})
+        target[name] = value
+    return overrides
+
+
 def cmd_train(args: argparse.Namespace) -> None:
     from foam.train import TrainConfig, train
 
@@ -149,7 +174,7 @@ def cmd_train(args: argparse.Namespace) -> None:
                          log_every=args.log_every, save_every=args.save_every,
                          eval_every=args.eval_every, seed=args.seed, val_fraction=args.val_fraction,
                          num_workers=args.num_workers, mixed_precision=args.mixed_precision, resume=args.resume,
-                         wandb=args.wandb, cpu=args.cpu)
+                         wandb=args.wandb, cpu=args.cpu, policy_overrides=parse_overrides(args.set))
     result = train(config)
     if result.process_index == 0:  # one report per DDP run
         print(json.dumps(result.to_dict()) if args.json else result.summary())
@@ -269,6 +294,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue OUT from checkpoints/last, exactly")
     p.add_argument("--wandb", action="store_true", help="also log to Weights & Biases (needs wandb)")
     p.add_argument("--cpu", action="store_true", help="train on the CPU even where a GPU is visible")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="change a PolicyConfig field of the preset (JSON value), repeatable: "
+                        "--set image_shift=4 --set features.crop=[0.25,0.1,0.5,0.8]")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_train)
 

@@ -215,8 +215,6 @@ class _Roller:
             from foam.sim.registry import get_scenario, get_task
 
             scene = get_scenario(get_task(task).scenario).scene
-            if any(camera.endswith("_wrist") for camera in self.features.cameras):
-                scene = dataclasses.replace(scene, wrist_cameras=True)
             if self.settings.disturbance is not None:
                 scene = self.settings.disturbance.scene(scene)
             self.envs[task] = FoamEnv(task, image_size=self.render_size,
@@ -230,10 +228,11 @@ class _Roller:
         self.goal.close()
 
     # The policy's view of an observation: frames resized exactly as training resized them.
-    def _pixels(self, frame: np.ndarray):
-        from foam.data.dataset import resize_frames
+    def _pixels(self, frame: np.ndarray, camera: str = "head"):
+        from foam.data.dataset import CROPPED_CAMERA, resize_frames
 
-        resized = resize_frames(frame[None], self.features.image_size)[0]
+        crop = self.features.crop if camera == CROPPED_CAMERA else None
+        resized = resize_frames(frame[None], self.features.image_size, crop)[0]
         return self.torch.from_numpy(resized).permute(2, 0, 1).float().div_(255.0)
 
     def _autocast(self):
@@ -256,7 +255,8 @@ class _Roller:
     def predict(self, observation: dict[str, Any], inputs: dict[str, Any]) -> np.ndarray:
         torch = self.torch
         frames = observation["images"]
-        images = torch.stack([self._pixels(frames[camera]) for camera in self.features.cameras])
+        images = torch.stack([self._pixels(frames[camera], camera)
+                              for camera in self.features.cameras])
         batch = {"images": images[None].to(self.device),
                  "qpos": torch.from_numpy(observation["qpos"])[None].to(self.device)}
         if "instruction_embedding" in inputs:

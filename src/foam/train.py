@@ -86,6 +86,10 @@ RUN_CONTROL_FIELDS = frozenset(
 )
 
 
+# Validation's action loss decoded from z = 0 (as at inference) is logged as val_prior_l1.
+PRIOR_PREFIX = "prior_"
+
+
 class ResumeMismatchError(ValueError):
     """``resume=True`` with settings that differ from the run being resumed."""
 
@@ -455,9 +459,13 @@ class _Run:
                 stats, _ = load_or_compute_stats(train_files, default_cache_dir(files))
                 stats_data = stats.to_dict()
             self.stats = NormalizationStats.from_dict(stats_data)
+            if self.resume_from is None:
+                trained = sorted({read_info(p).instruction for p in train_files})
+                self.stats = self.stats.with_instructions(self.instruction_table.stack(trained))
             options = dict(chunk_size=features.chunk_size, image_size=features.image_size,
                            instruction_embeddings=self.instruction_table, cameras=features.cameras,
-                           task_names=info.tasks, cache_dir=default_cache_dir(files))
+                           task_names=info.tasks, cache_dir=default_cache_dir(files),
+                           crop=features.crop)
             self.train_set = EpisodeDataset(train_files, **options)
             self.val_set = EpisodeDataset(val_files, **options) if val_files else None
 
@@ -650,11 +658,16 @@ class _Run:
                     samples = default_collate([self.val_set[i] for i in indices])
                     batch = _to_device(samples, self.device)
                     _, terms = policy(batch)
+                    if self.policy_config.use_cvae:
+                        # What inference sees: the action loss decoded from the prior mean.
+                        _, prior = policy(batch, prior_latent=True)
+                        terms[PRIOR_PREFIX + self.policy_config.action_loss] = (
+                            prior[self.policy_config.action_loss])
                     for name, value in terms.items():
                         sums[name] = sums.get(name, 0.0) + value * len(indices)
         finally:
             policy.train()
-        names = sorted(_loss_terms(self.policy_config))
+        names = sorted(_loss_terms(self.policy_config, validation=True))
         count = sum(len(indices) for indices in mine)
         totals = torch.tensor([*(sums.get(n, 0.0) for n in names), count], device=self.device,
                               dtype=torch.float64)
@@ -727,10 +740,12 @@ class _Window:
         return self.data_seconds / self.seconds if self.seconds else 0.0
 
 
-def _loss_terms(config: PolicyConfig) -> set[str]:
+def _loss_terms(config: PolicyConfig, validation: bool = False) -> set[str]:
     names = {"loss", config.action_loss}
     if config.use_cvae:
         names.add("kl")
+        if validation:
+            names.add(PRIOR_PREFIX + config.action_loss)
     if config.foresight:
         names.add("foresight")
     return names

@@ -49,6 +49,9 @@ from foam.data.episode import (
 CACHE_DIRNAME = ".foam_cache"
 # Bump when resize_frames changes: the version is part of every cache key.
 RESIZE_VERSION = 1
+# Crops apply to this camera's frames and to the goal image (a frame of it); wrist views are
+# whole frames.
+CROPPED_CAMERA = GOAL_CAMERA
 _RESIZE_BATCH = 32
 
 
@@ -84,13 +87,34 @@ def split_episodes(
     return sorted(train), sorted(val)
 
 
-def resize_frames(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+Crop = tuple[float, float, float, float]
+
+
+def crop_box(frame_size: tuple[int, int], crop: Crop) -> tuple[int, int, int, int]:
+    """Pixel rows and columns ``(top, bottom, left, right)`` of ``crop`` in a frame of
+    ``frame_size``. ``crop`` is ``(top, left, height, width)`` as fractions of the frame, so one
+    crop serves every render size; edges round to the nearest pixel."""
+    height, width = frame_size
+    top, left, crop_height, crop_width = crop
+    box = (round(top * height), round((top + crop_height) * height),
+           round(left * width), round((left + crop_width) * width))
+    if box[1] - box[0] < 1 or box[3] - box[2] < 1:
+        raise ValueError(f"crop {crop} of a {height}x{width} frame is empty")
+    return box
+
+
+def resize_frames(frames: np.ndarray, size: tuple[int, int], crop: Crop | None = None) -> np.ndarray:
     """(N, H, W, 3) uint8 -> (N, h, w, 3) uint8 with antialiased bilinear filtering.
 
-    Antialiasing averages over the source footprint when shrinking (480x640 -> 96x128 is 5x), so
-    thin objects do not flicker in and out as they would with plain subsampling.
+    ``crop`` (see :func:`crop_box`) cuts the region first, so a workspace that fills a fraction
+    of the frame fills the policy's input. Antialiasing averages over the source footprint
+    when shrinking (480x640 -> 96x128 is 5x), so thin objects do not flicker in and out as they
+    would with plain subsampling.
     """
     frames = np.asarray(frames)
+    if crop is not None:
+        top, bottom, left, right = crop_box(frames.shape[1:3], crop)
+        frames = frames[:, top:bottom, left:right]
     if frames.shape[1:3] == tuple(size):
         return frames.copy()
     pixels = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float()
@@ -119,15 +143,17 @@ def load_or_build_frame_cache(
     image_size: tuple[int, int],
     cache_dir: str | Path,
     in_memory: bool | None = None,
+    crop: Crop | None = None,
 ) -> FrameCache:
-    """The resized frames of ``files``, built on first use; ``in_memory=None`` decides by free RAM."""
+    """The resized (and cropped, see :func:`resize_frames`) frames of ``files``, built on first
+    use; ``in_memory=None`` decides by free RAM."""
     cache_dir = Path(cache_dir)
-    key = _cache_key(files, cameras, image_size)
+    key = _cache_key(files, cameras, image_size, crop)
     height, width = image_size
     frames_path = cache_dir / f"frames-{height}x{width}-{key}.npy"
     goals_path = cache_dir / f"goals-{height}x{width}-{key}.npy"
     if not (frames_path.exists() and goals_path.exists()):
-        _build_frame_cache(files, cameras, image_size, frames_path, goals_path)
+        _build_frame_cache(files, cameras, image_size, frames_path, goals_path, crop)
     frames = np.load(frames_path, mmap_mode="r")
     goals = np.load(goals_path, mmap_mode="r")
     if in_memory is None:
@@ -137,8 +163,12 @@ def load_or_build_frame_cache(
     return FrameCache(frames=frames, goals=goals, frames_path=frames_path, goals_path=goals_path)
 
 
-def _cache_key(files: Sequence[str | Path], cameras: Sequence[str], image_size: tuple[int, int]) -> str:
-    spec = json.dumps([files_fingerprint(files), list(cameras), list(image_size), RESIZE_VERSION])
+def _cache_key(files: Sequence[str | Path], cameras: Sequence[str], image_size: tuple[int, int],
+               crop: Crop | None = None) -> str:
+    spec = [files_fingerprint(files), list(cameras), list(image_size), RESIZE_VERSION]
+    if crop is not None:  # uncropped caches keep the keys they had before crops existed
+        spec.append(list(crop))
+    spec = json.dumps(spec)
     return hashlib.sha256(spec.encode()).hexdigest()[:16]
 
 
@@ -148,6 +178,7 @@ def _build_frame_cache(
     image_size: tuple[int, int],
     frames_path: Path,
     goals_path: Path,
+    crop: Crop | None = None,
 ) -> None:
     from tqdm import tqdm
 
@@ -167,11 +198,13 @@ def _build_frame_cache(
         for episode_index, info in enumerate(tqdm(infos, desc=f"resizing frames to {image_size}", disable=None)):
             for camera_index, camera in enumerate(cameras):
                 position = start
+                camera_crop = crop if camera == CROPPED_CAMERA else None
                 for batch in iter_frames(info.path, camera, _RESIZE_BATCH):
-                    frames[position : position + len(batch), camera_index] = resize_frames(batch, image_size)
+                    frames[position : position + len(batch), camera_index] = resize_frames(
+                        batch, image_size, camera_crop)
                     position += len(batch)
             goal = read_episode(info.path, load_images=False).goal_image
-            goals[episode_index] = resize_frames(goal[None], image_size)[0]
+            goals[episode_index] = resize_frames(goal[None], image_size, crop)[0]
             start += info.length
         frames.flush()
         del frames
@@ -210,6 +243,7 @@ class EpisodeDataset(Dataset):
         task_names: Sequence[str] | None = None,
         cache_dir: str | Path | None = None,
         in_memory: bool | None = None,
+        crop: Crop | None = None,
     ) -> None:
         if chunk_size < 1:
             raise ValueError(f"chunk_size is {chunk_size}, expected >= 1")
@@ -219,6 +253,7 @@ class EpisodeDataset(Dataset):
         self.chunk_size = chunk_size
         self.image_size = (int(image_size[0]), int(image_size[1]))
         self.cameras = tuple(cameras)
+        self.crop = None if crop is None else tuple(float(v) for v in crop)
         self.episodes = [read_info(path) for path in self.files]
         check_consistent(self.episodes)
         absent = [camera for camera in self.cameras if camera not in self.episodes[0].cameras]
@@ -242,7 +277,8 @@ class EpisodeDataset(Dataset):
             [np.asarray(instruction_embeddings[e.instruction], dtype=np.float32) for e in self.episodes]
         )
         self._cache = load_or_build_frame_cache(
-            self.files, self.cameras, self.image_size, cache_dir or default_cache_dir(self.files), in_memory
+            self.files, self.cameras, self.image_size, cache_dir or default_cache_dir(self.files), in_memory,
+            self.crop,
         )
 
     def __len__(self) -> int:

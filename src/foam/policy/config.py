@@ -51,6 +51,9 @@ class PolicyFeatures:
         state_dim: length of ``qpos``.
         action_dim: length of one action.
         chunk_size: k, actions predicted per query (FoAM: about the longest episode).
+        crop: None, or the region ``(top, left, height, width)``, as fractions of the frame, cut
+            from every head frame and from the goal image before resizing to ``image_size``
+            (wrist frames stay whole). The same fractions apply at any render size.
     """
 
     cameras: tuple[str, ...] = ("head",)
@@ -58,11 +61,22 @@ class PolicyFeatures:
     state_dim: int = 14
     action_dim: int = 14
     chunk_size: int = 450
+    crop: tuple[float, float, float, float] | None = None
 
     def __post_init__(self):
         # JSON gives lists; the dataclass is frozen, so normalise through object.__setattr__.
         object.__setattr__(self, "cameras", tuple(self.cameras))
         object.__setattr__(self, "image_size", tuple(self.image_size))
+        if self.crop is not None:
+            object.__setattr__(self, "crop", tuple(float(v) for v in self.crop))
+            if len(self.crop) != 4:
+                _fail("crop", self.crop, "need 4 fractions (top, left, height, width)")
+            top, left, height, width = self.crop
+            inside = (0 <= top < 1 and 0 <= left < 1 and height > 0 and width > 0
+                      and top + height <= 1 + 1e-9 and left + width <= 1 + 1e-9)
+            if not inside:
+                _fail("crop", self.crop, "need a box inside the frame: 0 <= top, left; "
+                      "height, width > 0; top + height <= 1; left + width <= 1")
         named = all(isinstance(c, str) and c for c in self.cameras)
         if not self.cameras or len(set(self.cameras)) != len(self.cameras) or not named:
             _fail("cameras", self.cameras, "need one or more distinct non-empty names")
@@ -133,6 +147,15 @@ class PolicyConfig:
         action_weight: alpha, weight of the action loss.
         kl_weight: gamma, weight of the KL term.
 
+        image_shift: random-shift augmentation in training (DrQ): every sample's frames and
+            its goal image are padded by this many pixels (edge-replicated) and cut back at one
+            random offset, the same for all of that sample's images so goal and observation
+            stay aligned; 0 = off. Never applied at evaluation or validation.
+        instruction_norm: centre the instruction embedding on the training instructions' mean
+            and divide by their RMS spread (stats.json keeps both). MiniLM puts "left" and
+            "right" 0.96 apart in cosine, and 91% of an embedding's length is shared by all
+            tasks: centring and scaling make the differences the projection sees large.
+
         lr: AdamW learning rate of everything but the image backbone.
         backbone_lr: AdamW learning rate of the image backbone(s).
         weight_decay: AdamW weight decay.
@@ -177,6 +200,9 @@ class PolicyConfig:
     action_weight: float = 1.0
     kl_weight: float = 10.0
 
+    image_shift: int = 0
+    instruction_norm: bool = False
+
     lr: float = 1e-5
     backbone_lr: float = 1e-5
     weight_decay: float = 1e-4
@@ -208,6 +234,8 @@ class PolicyConfig:
                 self._reject(name, "need a positive integer")
         if self.d_model % self.n_heads:
             self._reject("n_heads", f"must divide d_model={self.d_model}")
+        if not isinstance(self.image_shift, int) or self.image_shift < 0:
+            self._reject("image_shift", "need an integer number of pixels >= 0")
         if not 0.0 <= self.dropout < 1.0:
             self._reject("dropout", "need 0 <= dropout < 1")
         non_negative = (
@@ -273,6 +301,8 @@ class PolicyConfig:
         data = dataclasses.asdict(self)
         data["features"]["cameras"] = list(self.features.cameras)
         data["features"]["image_size"] = list(self.features.image_size)
+        if self.features.crop is not None:
+            data["features"]["crop"] = list(self.features.crop)
         data["film_stages"] = list(self.film_stages)
         return data
 

@@ -18,18 +18,21 @@ weights, frozen goal encoder included) and stats.json (normalisation statistics)
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 from torch import nn
 
 from foam.policy.config import LANGUAGE_EMBEDDING_DIM, PolicyConfig, PolicyFeatures
+from foam.policy.augment import random_shift
 from foam.policy.core import PolicyCore
 
 CONFIG_FILE = "config.json"
@@ -38,6 +41,8 @@ STATS_FILE = "stats.json"
 # Dimensions that barely move (a resting arm, a gripper never used) would otherwise be scaled
 # up by 1/std; ACT clips the same way.
 STD_FLOOR = 1e-2
+# Per-dimension RMS spread of the training instructions below which it is not divided by.
+INSTRUCTION_SCALE_FLOOR = 1e-2
 FORESIGHT_HUBER_DELTA = 1.0
 
 
@@ -53,9 +58,16 @@ class NormalizationStats:
     qpos_std: tuple[float, ...]
     action_mean: tuple[float, ...]
     action_std: tuple[float, ...]
+    # The training instructions' mean embedding and RMS spread (empty: not computed).
+    instruction_mean: tuple[float, ...] = ()
+    instruction_scale: float = 1.0
 
     def __post_init__(self):
-        for name in ("qpos_mean", "qpos_std", "action_mean", "action_std"):
+        object.__setattr__(self, "instruction_scale", float(self.instruction_scale))
+        if not (math.isfinite(self.instruction_scale) and self.instruction_scale > 0):
+            raise ValueError(f"normalisation stats instruction_scale must be > 0, got "
+                             f"{self.instruction_scale}")
+        for name in ("qpos_mean", "qpos_std", "action_mean", "action_std", "instruction_mean"):
             values = tuple(float(v) for v in getattr(self, name))
             object.__setattr__(self, name, values)
             if not all(math.isfinite(v) for v in values):
@@ -73,7 +85,9 @@ class NormalizationStats:
         (min, max, other features, as in LeRobot's stats.json) are ignored."""
         try:
             qpos, action = data["qpos"], data["action"]
-            return cls(qpos["mean"], qpos["std"], action["mean"], action["std"])
+            instruction = data.get("instruction", {"mean": (), "scale": 1.0})
+            return cls(qpos["mean"], qpos["std"], action["mean"], action["std"],
+                       instruction["mean"], instruction["scale"])
         except KeyError as missing:
             raise ValueError(
                 f"normalisation stats need qpos and action mean and std; missing {missing}"
@@ -83,9 +97,25 @@ class NormalizationStats:
         return {
             "qpos": {"mean": list(self.qpos_mean), "std": list(self.qpos_std)},
             "action": {"mean": list(self.action_mean), "std": list(self.action_std)},
+            **({"instruction": {"mean": list(self.instruction_mean),
+                                "scale": self.instruction_scale}}
+               if self.instruction_mean else {}),
         }
 
+    def with_instructions(self, embeddings: np.ndarray) -> NormalizationStats:
+        """These stats plus the mean and RMS spread of the (n, 384) training instructions."""
+        embeddings = np.asarray(embeddings, dtype=np.float64)
+        mean = embeddings.mean(axis=0)
+        spread = float(np.sqrt(((embeddings - mean) ** 2).mean()))
+        # One instruction has no spread; the floor keeps a new instruction's offset moderate.
+        return dataclasses.replace(self, instruction_mean=tuple(mean),
+                                   instruction_scale=max(spread, INSTRUCTION_SCALE_FLOOR))
+
     def check_matches(self, features: PolicyFeatures) -> None:
+        if self.instruction_mean and len(self.instruction_mean) != LANGUAGE_EMBEDDING_DIM:
+            raise CheckpointMismatchError(
+                f"normalisation stats have a {len(self.instruction_mean)}-d instruction mean, "
+                f"embeddings are {LANGUAGE_EMBEDDING_DIM}-d")
         sizes = (len(self.qpos_mean), len(self.action_mean))
         if sizes != (features.state_dim, features.action_dim):
             raise CheckpointMismatchError(
@@ -123,6 +153,19 @@ class FoamPolicy(nn.Module):
             if name.endswith("std"):
                 values = values.clamp(min=STD_FLOOR)
             self.register_buffer(name, values, persistent=False)
+        if config.instruction_norm and config.uses_language:
+            if not stats.instruction_mean:
+                raise ValueError(
+                    "instruction_norm=True needs the training instructions' statistics "
+                    "(NormalizationStats.with_instructions); these stats have none")
+            self.register_buffer("instruction_mean", torch.tensor(stats.instruction_mean),
+                                 persistent=False)
+
+    def normalize_instruction(self, embedding: torch.Tensor | None) -> torch.Tensor | None:
+        """The embedding as the network sees it: centred and scaled under instruction_norm."""
+        if embedding is None or not (self.config.instruction_norm and self.config.uses_language):
+            return embedding
+        return (embedding - self.instruction_mean) / self.stats.instruction_scale
 
     # Normalisation ----------------------------------------------------------------------
 
@@ -137,18 +180,28 @@ class FoamPolicy(nn.Module):
 
     # Training ---------------------------------------------------------------------------
 
-    def forward(self, batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
-        """Training loss and its terms: {"loss", "l1" (or "mse"), "kl"?, "foresight"?}."""
+    def forward(
+        self, batch: Mapping[str, torch.Tensor], prior_latent: bool = False
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """Training loss and its terms: {"loss", "l1" (or "mse"), "kl"?, "foresight"?}.
+
+        ``prior_latent`` decodes from z = 0, as inference does, instead of from the CVAE
+        posterior, which sees the target actions: a loss that is low only with the posterior
+        means the latent, not the observation, carries what the policy needs (no "kl" term).
+        """
         c = self.config
         self._check_batch(batch, training=True)
         action_pad = batch["action_pad"]
         target = self.normalize_action(batch["action"])
+        images, goal_image = batch["images"], batch.get("goal_image")
+        if c.image_shift and self.training:
+            images, goal_image = random_shift(images, goal_image, c.image_shift)
         output = self.core(
-            images=batch["images"],
+            images=images,
             qpos=self.normalize_qpos(batch["qpos"]),
-            instruction=batch.get("instruction_embedding"),
-            goal_image=batch.get("goal_image"),
-            actions=target,
+            instruction=self.normalize_instruction(batch.get("instruction_embedding")),
+            goal_image=goal_image,
+            actions=None if prior_latent else target,
             action_pad=action_pad,
             goal_index=batch.get("goal_index") if c.foresight else None,
         )
@@ -209,7 +262,7 @@ class FoamPolicy(nn.Module):
             output = self.core(
                 images=batch["images"],
                 qpos=self.normalize_qpos(batch["qpos"]),
-                instruction=batch.get("instruction_embedding"),
+                instruction=self.normalize_instruction(batch.get("instruction_embedding")),
                 goal_image=None if goal_tokens is not None else batch.get("goal_image"),
                 goal_tokens=goal_tokens,
             )
@@ -225,7 +278,8 @@ class FoamPolicy(nn.Module):
             raise KeyError(f"policy {self.config.policy!r} needs batch['goal_image'] to encode")
         self._check_batch(batch, training=False, check=("goal_image", "instruction_embedding"))
         with self._evaluating():
-            return self.core.encode_goal(batch["goal_image"], batch.get("instruction_embedding"))
+            return self.core.encode_goal(
+                batch["goal_image"], self.normalize_instruction(batch.get("instruction_embedding")))
 
     def cast_matmul_weights(self, dtype: torch.dtype = torch.bfloat16) -> FoamPolicy:
         """Store, once, the weights autocast would cast to ``dtype`` at every call.

@@ -14,7 +14,7 @@ from foam.sim.handles import Sim
 from foam.sim.registry import get_scenario, get_task
 from foam.sim.render import CameraRenderer
 from foam.sim.robot import ACTION_DIM, ARM_DOF, ARMS, PER_ARM
-from foam.sim.scene import CONTROL_HZ, SUBSTEPS, SceneConfig, compiled_model
+from foam.sim.scene import CONTROL_HZ, SUBSTEPS, WRIST_CAMERAS, SceneConfig, compiled_model
 
 STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 
@@ -41,6 +41,9 @@ class FoamEnv(gym.Env):
         self.task = get_task(task)
         self.scenario = get_scenario(self.task.scenario)
         self.scene = scene if scene is not None else self.scenario.scene
+        if any(camera in WRIST_CAMERAS for camera in cameras) and not self.scene.wrist_cameras:
+            # Asking for a wrist camera is asking for the scene that has it (no physics change).
+            self.scene = dataclasses.replace(self.scene, wrist_cameras=True)
         try:
             self.options = dataclasses.replace(self.scenario.options, **(options or {}))
         except TypeError as error:
