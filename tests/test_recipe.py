@@ -277,3 +277,23 @@ def test_wrist_camera_policy_evaluates_end_to_end(recorded, tmp_path):
                    goal=OracleGoal(steps=10))
     assert run.results["config"]["cameras"] == ["head", "left_wrist"]
     assert run.results["tasks"][TASK]["trials"] == 1
+
+
+def test_samples_before_the_robot_moves_target_the_chunk_that_starts_moving(recorded):
+    table = InstructionTable.build([read_info(recorded[0]).instruction])
+    options = dict(chunk_size=20, image_size=(32, 40), instruction_embeddings=table)
+    plain = EpisodeDataset(recorded, **options)
+    aligned = EpisodeDataset(recorded, **options, start_tolerance=0.02)
+    actions = read_episode(recorded[0], load_images=False).action
+    onset = int(np.argmax(np.abs(actions - actions[0]).max(axis=1) > 0.02))
+    assert 3 < onset < 40  # min-jerk sets off slowly
+    for step in (0, onset - 1):
+        sample = aligned[step]
+        assert np.allclose(sample["action"].numpy(), actions[onset:onset + 20])
+        assert torch.equal(sample["images"], plain[step]["images"])  # observations unchanged
+    for step in (onset, onset + 5, 440):
+        for key in ("action", "action_pad", "goal_index"):
+            assert torch.equal(aligned[step][key], plain[step][key])
+    assert np.allclose(plain[0]["action"].numpy(), actions[:20])
+    with pytest.raises(ValueError, match="start_tolerance"):
+        PolicyConfig(start_tolerance=-1.0)

@@ -465,7 +465,7 @@ class _Run:
             options = dict(chunk_size=features.chunk_size, image_size=features.image_size,
                            instruction_embeddings=self.instruction_table, cameras=features.cameras,
                            task_names=info.tasks, cache_dir=default_cache_dir(files),
-                           crop=features.crop)
+                           crop=features.crop, start_tolerance=self.policy_config.start_tolerance)
             self.train_set = EpisodeDataset(train_files, **options)
             self.val_set = EpisodeDataset(val_files, **options) if val_files else None
 

@@ -244,6 +244,7 @@ class EpisodeDataset(Dataset):
         cache_dir: str | Path | None = None,
         in_memory: bool | None = None,
         crop: Crop | None = None,
+        start_tolerance: float = 0.0,
     ) -> None:
         if chunk_size < 1:
             raise ValueError(f"chunk_size is {chunk_size}, expected >= 1")
@@ -272,6 +273,14 @@ class EpisodeDataset(Dataset):
         arrays = [read_episode(path, load_images=False) for path in self.files]
         self._qpos = np.concatenate([episode.qpos for episode in arrays])
         self._actions = np.concatenate([episode.action for episode in arrays])
+        # Where each episode's robot starts to move: the first action farther than
+        # start_tolerance from the first one (0 = no alignment).
+        if start_tolerance < 0:
+            raise ValueError(f"start_tolerance is {start_tolerance}, expected >= 0")
+        self.start_tolerance = float(start_tolerance)
+        self._onsets = np.zeros(len(arrays), dtype=np.int64)
+        if start_tolerance > 0:
+            self._onsets = np.array([_motion_onset(e.action, start_tolerance) for e in arrays])
         self._task_ids = np.array([self.task_names.index(e.task) for e in self.episodes], dtype=np.int64)
         self._embeddings = np.stack(
             [np.asarray(instruction_embeddings[e.instruction], dtype=np.float32) for e in self.episodes]
@@ -289,9 +298,13 @@ class EpisodeDataset(Dataset):
         episode = int(self._episode_of_sample[index])
         start, length = int(self._starts[episode]), int(self._lengths[episode])
         step = index - start
-        n_valid = min(self.chunk_size, length - step)
+        # Before the robot moves, the frame cannot tell how long it has rested, so targets
+        # would be the median of chunks starting 0..onset steps early: nearly at rest, a
+        # fixed point once re-queried every step. Such samples learn to start right away.
+        first = start + max(step, int(self._onsets[episode]))
+        n_valid = min(self.chunk_size, start + length - first)
         action = np.empty((self.chunk_size, STATE_DIM), np.float32)
-        action[:n_valid] = self._actions[index : index + n_valid]
+        action[:n_valid] = self._actions[first : first + n_valid]
         action[n_valid:] = self._actions[start + length - 1]
         return {
             "images": _to_float_image(self._cache.frames[index]),
@@ -321,6 +334,13 @@ class EpisodeDataset(Dataset):
             frames_path=frames_path,
             goals_path=goals_path,
         )
+
+
+def _motion_onset(actions: np.ndarray, tolerance: float) -> int:
+    """The first step whose action differs from the first action by more than ``tolerance``
+    in some coordinate (the last step if none does)."""
+    moved = np.abs(actions - actions[0]).max(axis=1) > tolerance
+    return int(np.argmax(moved)) if moved.any() else len(actions) - 1
 
 
 def _to_float_image(pixels: np.ndarray) -> torch.Tensor:

@@ -151,6 +151,11 @@ class PolicyConfig:
             its goal image are padded by this many pixels (edge-replicated) and cut back at one
             random offset, the same for all of that sample's images so goal and observation
             stay aligned; 0 = off. Never applied at evaluation or validation.
+        start_tolerance: training targets of the steps before the robot first moves (every
+            action within this many radians of the episode's first) are the chunk that starts
+            where it moves, so the policy learns to set off from rest instead of predicting
+            the median rest-then-move chunk, which re-queried every step keeps it at rest.
+            0 = the recorded chunks as they are.
         instruction_norm: centre the instruction embedding on the training instructions' mean
             and divide by their RMS spread (stats.json keeps both). MiniLM puts "left" and
             "right" 0.96 apart in cosine, and 91% of an embedding's length is shared by all
@@ -201,6 +206,7 @@ class PolicyConfig:
     kl_weight: float = 10.0
 
     image_shift: int = 0
+    start_tolerance: float = 0.0
     instruction_norm: bool = False
 
     lr: float = 1e-5
@@ -234,6 +240,8 @@ class PolicyConfig:
                 self._reject(name, "need a positive integer")
         if self.d_model % self.n_heads:
             self._reject("n_heads", f"must divide d_model={self.d_model}")
+        if not self.start_tolerance >= 0:
+            self._reject("start_tolerance", "need radians >= 0")
         if not isinstance(self.image_shift, int) or self.image_shift < 0:
             self._reject("image_shift", "need an integer number of pixels >= 0")
         if not 0.0 <= self.dropout < 1.0:
