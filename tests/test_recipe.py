@@ -126,7 +126,7 @@ def _identity_stats(features: PolicyFeatures) -> NormalizationStats:
 
 
 def test_shift_changes_the_training_loss_only():
-    plain_config = _tiny_config("foam")
+    plain_config = _tiny_config("foam", image_shift=0)
     shifted_config = dataclasses.replace(plain_config, image_shift=4)
     torch.manual_seed(0)
     plain = FoamPolicy(plain_config, _identity_stats(plain_config.features))
@@ -268,12 +268,23 @@ def test_evaluation_feeds_the_policy_what_training_fed_it(policy_name, recorded,
     assert np.abs(evaluated - trained).max() < 1e-4
 
 
-def test_wrist_camera_policy_evaluates_end_to_end(recorded, tmp_path):
-    config = dataclasses.replace(_tiny_config("foam"), features=PolicyFeatures(
-        cameras=("head", "left_wrist"), image_size=(32, 40), chunk_size=8, crop=CROP))
-    table = InstructionTable.build([read_info(recorded[0]).instruction, "Pick the right red block"])
-    _checkpoint(tmp_path / "ckpt", config, recorded, table)
-    run = evaluate(tmp_path / "ckpt", [TASK], 1, tmp_path / "eval", max_steps=5, videos=0,
+def test_wrist_cameras_and_crop_flow_from_record_through_train_to_eval(recorded, tmp_path):
+    from foam.train import TrainConfig, train
+
+    tiny = _tiny_config("foam")
+    overrides = {name: getattr(tiny, name) for name in (
+        "backbone_width", "token_dim", "d_model", "n_heads", "ffn_dim", "n_decoder_layers",
+        "latent_dim", "n_encoder_layers", "n_posterior_layers")}
+    overrides.update(features={"cameras": ["head", "left_wrist"], "image_size": [32, 40],
+                               "chunk_size": 8, "crop": list(CROP)},
+                     image_shift=2, start_tolerance=0.02, instruction_norm=True)
+    result = train(TrainConfig(policy="foam", data=str(recorded[0].parent), out=str(tmp_path / "run"),
+                               preset="cpu", steps=2, batch_size=2, val_fraction=0.0,
+                               num_workers=0, policy_overrides=overrides))
+    checkpoint = FoamPolicy.from_pretrained(result.checkpoint)
+    assert checkpoint.config.features.cameras == ("head", "left_wrist")
+    assert checkpoint.config.features.crop == CROP and checkpoint.stats.instruction_mean
+    run = evaluate(tmp_path / "run", [TASK], 1, tmp_path / "eval", max_steps=5, videos=0,
                    goal=OracleGoal(steps=10))
     assert run.results["config"]["cameras"] == ["head", "left_wrist"]
     assert run.results["tasks"][TASK]["trials"] == 1

@@ -385,12 +385,18 @@ _PAPER_DIFFERENCES: dict[str, dict[str, Any]] = {
 # tens of samples/s. Dropout is off: tens of minutes on CPU see less than an epoch, and its
 # masks over k x k attention maps cost a fifth of a step. No ImageNet weights are assumed
 # offline, hence a trainable goal encoder shared with the observations.
+#
+# Measured on Pick Color Blocks (docs/cpu_recipe.md): a 4-pixel random shift, and targets that
+# set off at once from rest (start_tolerance), both raised closed-loop success; the workspace
+# crop depends on the scene, so it is the data's setting (features.crop), not the preset's.
 _CPU_COMMON: dict[str, Any] = {
     "features": PolicyFeatures(image_size=(96, 128), chunk_size=100),
     "backbone_width": 16,
     "backbone_weights": None,
     "goal_encoder": "shared",
     "dropout": 0.0,
+    "image_shift": 4,
+    "start_tolerance": 0.02,
     "lr": 1e-4,
     "backbone_lr": 1e-4,
 }
