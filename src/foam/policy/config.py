@@ -385,18 +385,15 @@ _PAPER_DIFFERENCES: dict[str, dict[str, Any]] = {
 # tens of samples/s. Dropout is off: tens of minutes on CPU see less than an epoch, and its
 # masks over k x k attention maps cost a fifth of a step. No ImageNet weights are assumed
 # offline, hence a trainable goal encoder shared with the observations.
-#
-# Measured on Pick Color Blocks (docs/cpu_recipe.md): a 4-pixel random shift, and targets that
-# set off at once from rest (start_tolerance), both raised closed-loop success; the workspace
-# crop depends on the scene, so it is the data's setting (features.crop), not the preset's.
+# The precise block tasks need more than the preset (docs/cpu_recipe.md): a workspace crop
+# (the scene's setting), a random shift, start alignment, more data and chunks executed
+# 25 steps open-loop at evaluation; those are flags, measured there, not yet preset values.
 _CPU_COMMON: dict[str, Any] = {
     "features": PolicyFeatures(image_size=(96, 128), chunk_size=100),
     "backbone_width": 16,
     "backbone_weights": None,
     "goal_encoder": "shared",
     "dropout": 0.0,
-    "image_shift": 4,
-    "start_tolerance": 0.02,
     "lr": 1e-4,
     "backbone_lr": 1e-4,
 }
