@@ -32,7 +32,6 @@ scale better than threads).
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import json
 import logging
 import math
@@ -48,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from foam.data.episode import GOAL_CAMERA
 from foam.goal.providers import GoalProvider, NoGoal, make_goal_provider
 from foam.sim.disturbance import Disturbance, make_disturbance
 
@@ -228,11 +228,10 @@ class _Roller:
         self.goal.close()
 
     # The policy's view of an observation: frames resized exactly as training resized them.
-    def _pixels(self, frame: np.ndarray, camera: str = "head"):
-        from foam.data.dataset import CROPPED_CAMERA, resize_frames
+    def _pixels(self, frame: np.ndarray, camera: str = GOAL_CAMERA):
+        from foam.data.dataset import camera_view
 
-        crop = self.features.crop if camera == CROPPED_CAMERA else None
-        resized = resize_frames(frame[None], self.features.image_size, crop)[0]
+        resized = camera_view(frame[None], camera, self.features.image_size, self.features.crop)[0]
         return self.torch.from_numpy(resized).permute(2, 0, 1).float().div_(255.0)
 
     def _autocast(self):

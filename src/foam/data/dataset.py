@@ -103,6 +103,12 @@ def crop_box(frame_size: tuple[int, int], crop: Crop) -> tuple[int, int, int, in
     return box
 
 
+def camera_view(frames: np.ndarray, camera: str, size: tuple[int, int], crop: Crop | None) -> np.ndarray:
+    """What the policy sees of ``camera``'s frames: cropped (head camera and goal image only,
+    see ``CROPPED_CAMERA``) and resized. Training's cache and evaluation both call this."""
+    return resize_frames(frames, size, crop if camera == CROPPED_CAMERA else None)
+
+
 def resize_frames(frames: np.ndarray, size: tuple[int, int], crop: Crop | None = None) -> np.ndarray:
     """(N, H, W, 3) uint8 -> (N, h, w, 3) uint8 with antialiased bilinear filtering.
 
@@ -198,13 +204,12 @@ def _build_frame_cache(
         for episode_index, info in enumerate(tqdm(infos, desc=f"resizing frames to {image_size}", disable=None)):
             for camera_index, camera in enumerate(cameras):
                 position = start
-                camera_crop = crop if camera == CROPPED_CAMERA else None
                 for batch in iter_frames(info.path, camera, _RESIZE_BATCH):
-                    frames[position : position + len(batch), camera_index] = resize_frames(
-                        batch, image_size, camera_crop)
+                    frames[position : position + len(batch), camera_index] = camera_view(
+                        batch, camera, image_size, crop)
                     position += len(batch)
             goal = read_episode(info.path, load_images=False).goal_image
-            goals[episode_index] = resize_frames(goal[None], image_size, crop)[0]
+            goals[episode_index] = camera_view(goal[None], GOAL_CAMERA, image_size, crop)[0]
             start += info.length
         frames.flush()
         del frames
@@ -277,10 +282,8 @@ class EpisodeDataset(Dataset):
         # start_tolerance from the first one (0 = no alignment).
         if start_tolerance < 0:
             raise ValueError(f"start_tolerance is {start_tolerance}, expected >= 0")
-        self.start_tolerance = float(start_tolerance)
-        self._onsets = np.zeros(len(arrays), dtype=np.int64)
-        if start_tolerance > 0:
-            self._onsets = np.array([_motion_onset(e.action, start_tolerance) for e in arrays])
+        self._onsets = np.array([_motion_onset(e.action, start_tolerance) if start_tolerance else 0
+                                 for e in arrays], dtype=np.int64)
         self._task_ids = np.array([self.task_names.index(e.task) for e in self.episodes], dtype=np.int64)
         self._embeddings = np.stack(
             [np.asarray(instruction_embeddings[e.instruction], dtype=np.float32) for e in self.episodes]

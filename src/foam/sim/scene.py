@@ -138,7 +138,7 @@ WRIST_CAMERAS = tuple(f"{side}_wrist" for side in ARMS)
 def _add_wrist_cameras(spec: mujoco.MjSpec) -> None:
     for side in ARMS:
         gripper = spec.body(f"{side}/gripper")
-        gripper.add_camera(name=WRIST_CAMERAS[ARMS.index(side)], pos=[-0.06, 0, 0.02], fovy=75,
+        gripper.add_camera(name=f"{side}_wrist", pos=[-0.06, 0, 0.02], fovy=75,
                            xyaxes=[0, -1, 0, -0.5, 0, 0.866])
 
 
