@@ -11,6 +11,8 @@ from foam.sim.scenario import CATEGORIES, Scenario, TaskSpec
 # One module per scenario; each exports SCENARIOS (Pick Color Blocks also holds the unseen one).
 SCENARIO_MODULES: tuple[str, ...] = (
     "foam.sim.scenarios.pick_blocks",
+    "foam.sim.scenarios.transfer_blocks",
+    "foam.sim.scenarios.cover_markers",
     "foam.sim.scenarios.open_drawer",
     "foam.sim.scenarios.close_drawer",
 )

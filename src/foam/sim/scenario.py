@@ -57,6 +57,9 @@ class Scenario:
         progress: (sim, task, options, scene) -> int in 0..4, shaped diagnostic stages; 4 exactly
             when ``success`` holds (the env counts the hold time from it).
         plan: (sim, task, options, scene) -> Plan, the scripted expert's waypoints.
+        derived: extra task parameters computed from each grid point (name -> function of the
+            point's dict), usable in ``task_name``, ``instruction`` and ``arms`` like an axis
+            (e.g. the receiving arm of a handover, the other side of the grid's ``side``).
     """
 
     name: str
@@ -72,6 +75,7 @@ class Scenario:
     progress: Callable[[Sim, TaskSpec, Any, SceneConfig], int]
     plan: Callable[[Sim, TaskSpec, Any, SceneConfig], Plan]
     scene: SceneConfig = field(default=None)  # type: ignore[assignment]
+    derived: Mapping[str, Callable[[dict[str, str]], str]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.category not in CATEGORIES:
@@ -86,6 +90,7 @@ class Scenario:
         out = []
         for values in itertools.product(*(self.grid[axis] for axis in axes)):
             params = dict(zip(axes, values))
+            params |= {name: derive(dict(params)) for name, derive in self.derived.items()}
             words = {key: value.replace("_", " ") for key, value in params.items()}
             out.append(TaskSpec(
                 name=self.task_name.format(**params),

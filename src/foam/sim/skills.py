@@ -115,3 +115,91 @@ def go_home(home_pos: np.ndarray, home_rot: np.ndarray, home_joints: np.ndarray,
     settle exactly on the home joints (a no-op when IK stayed on the home branch)."""
     return [Waypoint(home_pos, home_rot, gripper, steps * 5 // 8, "home"),
             Waypoint(None, None, gripper, steps // 2, "settle", joints=np.asarray(home_joints))]
+
+
+def hold(previous: Waypoint, steps: int, label: str = "wait") -> Waypoint:
+    """Stay where ``previous`` ends (pose or joints, and gripper) for ``steps``: one arm waiting."""
+    return Waypoint(previous.pos, previous.rot, previous.gripper, steps, label, joints=previous.joints)
+
+
+def _index(waypoints: list[Waypoint], label: str) -> int:
+    for index, waypoint in enumerate(waypoints):
+        if waypoint.label == label:
+            return index
+    raise ValueError(f"no waypoint labelled {label!r} in this plan (labels: {[w.label for w in waypoints]})")
+
+
+def wait_for(waiting: list[Waypoint], label: str, other: list[Waypoint], other_label: str) -> list[Waypoint]:
+    """Synchronise two arms: delay ``waiting``'s waypoint ``label`` (with a hold before it) until
+    ``other``'s waypoint ``other_label`` has ended. Both lists share one clock from step 0."""
+    index = _index(waiting, label)
+    if index == 0:
+        raise ValueError(f"waypoint {label!r} is first; put a hold before it to give it something to wait at")
+    start = sum(w.steps for w in waiting[:index])
+    end = sum(w.steps for w in other[:_index(other, other_label) + 1])
+    if start >= end:
+        return list(waiting)
+    return [*waiting[:index], hold(waiting[index - 1], end - start), *waiting[index:]]
+
+
+def place(position: np.ndarray, yaw: float, grasp_height: float, clearance: float = 0.08,
+          timing: Timing = Timing()) -> list[Waypoint]:
+    """Carry a held object above ``position`` (where its centre goes), lower it, open, rise.
+
+    ``grasp_height`` is the tcp height above the object's centre that it was grasped at, so the
+    object arrives with its centre on ``position``.
+    """
+    rot = down_rotation(yaw)
+    down = position + np.array([0.0, 0.0, grasp_height])
+    above = down + np.array([0.0, 0.0, clearance])
+    return [
+        Waypoint(above, rot, CLOSED, timing.transport, "transport"),
+        Waypoint(down, rot, CLOSED, timing.descend, "lower"),
+        Waypoint(down, rot, OPEN, timing.grip, "release"),
+        Waypoint(above, rot, OPEN, timing.retreat, "retreat"),
+    ]
+
+
+def present(position: np.ndarray, yaw: float, grasp_height: float, timing: Timing = Timing()) -> list[Waypoint]:
+    """Bring a held object's centre to ``position`` in the air and keep it there (a handover's
+    giver side): tcp down at ``yaw``, so the object's faces across the tool x axis stay free."""
+    return [Waypoint(position + np.array([0.0, 0.0, grasp_height]), down_rotation(yaw), CLOSED, timing.transport,
+                     "present")]
+
+
+def give(position: np.ndarray, yaw: float, grasp_height: float, rise: float = 0.08,
+         timing: Timing = Timing()) -> list[Waypoint]:
+    """The giver lets go of a presented object and rises straight up, clear of the receiver."""
+    rot = down_rotation(yaw)
+    tcp = position + np.array([0.0, 0.0, grasp_height])
+    return [Waypoint(tcp, rot, OPEN, timing.grip, "release"),
+            Waypoint(tcp + np.array([0.0, 0.0, rise]), rot, OPEN, timing.retreat, "retreat")]
+
+
+def side_rotation(approach: np.ndarray, clamp: np.ndarray, pitch: float = 0.0) -> np.ndarray:
+    """tcp pointing along the horizontal ``approach`` tilted ``pitch`` rad downward, fingers
+    closing along the horizontal ``clamp`` (perpendicular to ``approach``)."""
+    u = np.array([approach[0], approach[1], 0.0]) / np.linalg.norm(approach[:2])
+    y = np.array([clamp[0], clamp[1], 0.0]) / np.linalg.norm(clamp[:2])
+    z = np.cos(pitch) * u - np.sin(pitch) * np.array([0.0, 0.0, 1.0])
+    return np.column_stack([np.cross(y, z), y, z])
+
+
+def receive(position: np.ndarray, approach: np.ndarray, clamp: np.ndarray, pitch: float = 0.0, depth: float = 0.0,
+            standoff: float = 0.10, timing: Timing = Timing()) -> list[Waypoint]:
+    """Take an object held in the air at ``position`` from the side: stand off along
+    ``approach``, move in until the tcp is ``depth`` short of the object's centre, close.
+
+    The first waypoint is reached in joint space (a large reorientation from home).
+    """
+    rot = side_rotation(approach, clamp, pitch)
+    tool = rot[:, 2]
+    grasp = position - depth * tool
+    return [Waypoint(grasp - standoff * tool, rot, OPEN, timing.reach, "pre-receive", via_joints=True),
+            Waypoint(grasp, rot, OPEN, timing.descend, "receive"),
+            Waypoint(grasp, rot, CLOSED, timing.grip, "grip")]
+
+
+def withdraw(waypoint: Waypoint, distance: float, steps: int, label: str = "withdraw") -> Waypoint:
+    """Back ``distance`` out along the tool axis from ``waypoint`` (keeping its rotation and gripper)."""
+    return Waypoint(waypoint.pos - distance * waypoint.rot[:, 2], waypoint.rot, waypoint.gripper, steps, label)

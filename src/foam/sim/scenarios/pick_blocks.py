@@ -38,6 +38,8 @@ class PickBlocksOptions:
         centre_x, centre_abs_y: cluster centre ranges (m); y mirrored per side.
         cluster: slot spacing, jitter and yaw range.
         lift_height: how far above the table the block's bottom must be for success (m).
+        grip_closure: gripper closure above which a gripper with the block between its fingers
+            counts as holding it.
         timing: expert segment durations.
     """
 
@@ -49,6 +51,7 @@ class PickBlocksOptions:
     centre_abs_y: Range = (0.23, 0.33)
     cluster: GridCluster = field(default_factory=GridCluster)
     lift_height: float = 0.05
+    grip_closure: float = 0.3
     timing: Timing = field(default_factory=Timing)
 
     def blocks(self) -> list[Block]:
@@ -60,12 +63,12 @@ def block_name(side: str, colour: str) -> str:
     return f"{side}_{colour}_block"
 
 
-def _build(spec: mujoco.MjSpec, options: PickBlocksOptions, scene: SceneConfig) -> None:
+def build_blocks(spec: mujoco.MjSpec, options: PickBlocksOptions, scene: SceneConfig) -> None:
     for block in options.blocks():
         block.build(spec.worldbody, dict(options.colours))
 
 
-def _sample(sim: Sim, task: TaskSpec, options: PickBlocksOptions, scene: SceneConfig,
+def sample_blocks(sim: Sim, task: TaskSpec, options: PickBlocksOptions, scene: SceneConfig,
             rng: np.random.Generator) -> None:
     z = scene.surface_height + options.block.half
     for side in ARMS:
@@ -78,11 +81,18 @@ def _sample(sim: Sim, task: TaskSpec, options: PickBlocksOptions, scene: SceneCo
             sim.set_free_pose(f"{block_name(side, colour)}/free", np.array([*xy, z]), yaw_quat(yaw))
 
 
+def gripping(sim: Sim, side: str, block: str, options: PickBlocksOptions) -> bool:
+    """``side``'s gripper is closed on the block: between its fingers with the jaws closed past
+    a third of the stroke (a 4 cm cube stops an 8.5 cm stroke at about half)."""
+    return between_fingers(sim, side, block, options) and sim.gripper_closure(side) > options.grip_closure
+
+
 def _target(task: TaskSpec) -> str:
     return block_name(task["side"], task["colour"])
 
 
-def _between_fingers(sim: Sim, side: str, block: str, options: PickBlocksOptions) -> bool:
+def between_fingers(sim: Sim, side: str, block: str, options: PickBlocksOptions) -> bool:
+    """The block's centre lies between ``side``'s finger pads (open or closed)."""
     local = sim.in_frame(sim.body_pos(block), side)
     half = options.block.half
     return abs(local[0]) < half + 0.01 and abs(local[1]) < half + 0.015 and abs(local[2]) < 0.04
@@ -92,15 +102,15 @@ def _success(sim: Sim, task: TaskSpec, options: PickBlocksOptions, scene: SceneC
     block = _target(task)
     bottom = sim.body_pos(block)[2] - options.block.half
     lifted = bottom >= scene.surface_height + options.lift_height
-    return bool(lifted and _between_fingers(sim, task["side"], block, options))
+    return bool(lifted and between_fingers(sim, task["side"], block, options))
 
 
 def _progress(sim: Sim, task: TaskSpec, options: PickBlocksOptions, scene: SceneConfig) -> int:
     block, side = _target(task), task["side"]
     if _success(sim, task, options, scene):
         return 4
-    between = _between_fingers(sim, side, block, options)
-    if between and sim.gripper_closure(side) > 0.3:
+    between = between_fingers(sim, side, block, options)
+    if between and sim.gripper_closure(side) > options.grip_closure:
         lifted = sim.body_pos(block)[2] - options.block.half > scene.surface_height + 0.01
         return 3 if lifted else 2
     tcp, _ = sim.tcp_pose(side)
@@ -123,8 +133,8 @@ _COMMON = dict(
     task_name="pick_{side}_{colour}_block",
     instruction="Pick the {side} {colour} block",
     arms="{side}",
-    build=_build,
-    sample=_sample,
+    build=build_blocks,
+    sample=sample_blocks,
     success=_success,
     progress=_progress,
     plan=_plan,
