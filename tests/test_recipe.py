@@ -16,7 +16,7 @@ from foam.data.episode import read_episode, read_info
 from foam.data.record import record
 from foam.evaluate import INSTRUCTIONS_FILE, _Roller, _Settings, evaluate
 from foam.goal.providers import OracleGoal
-from foam.policy.augment import random_shift
+from foam.policy.augment import drop_instructions, random_shift
 from foam.policy.config import POLICIES, PolicyConfig, PolicyFeatures
 from foam.policy.language import EMBEDDING_DIM, InstructionTable
 from foam.policy.policy import FoamPolicy, NormalizationStats
@@ -150,6 +150,63 @@ def test_shift_changes_the_training_loss_only():
     assert torch.equal(train_shifted, shifted(batch)[0])  # the global seed decides the shifts
 
 
+# --- instruction dropout ---------------------------------------------------------------------
+
+def test_instruction_dropout_zeroes_whole_samples_and_repeats_under_a_seed():
+    embedding = torch.randn(4000, EMBEDDING_DIM)
+    dropped = drop_instructions(embedding, 0.3, torch.Generator().manual_seed(1))
+    zeroed = (dropped == 0).all(-1)
+    kept = (dropped == embedding).all(-1)
+    assert bool((zeroed | kept).all())  # a sample loses all of its instruction or none of it
+    assert 0.27 < zeroed.float().mean().item() < 0.33
+    assert torch.equal(dropped, drop_instructions(embedding, 0.3, torch.Generator().manual_seed(1)))
+    assert drop_instructions(embedding, 0.0) is embedding
+
+
+def test_instruction_dropout_changes_the_training_loss_only():
+    plain_config = _tiny_config("foam")
+    dropping_config = dataclasses.replace(plain_config, instruction_dropout=0.5)
+    torch.manual_seed(0)
+    plain = FoamPolicy(plain_config, _identity_stats(plain_config.features))
+    dropping = FoamPolicy(dropping_config, _identity_stats(dropping_config.features))
+    dropping.load_state_dict(plain.state_dict())
+    batch = _batch(plain_config, size=16)
+    assert torch.equal(plain.predict_chunk(batch), dropping.predict_chunk(batch))
+    plain.eval(), dropping.eval()
+    torch.manual_seed(5)  # the posterior's sample
+    eval_plain = plain(batch)[0]
+    torch.manual_seed(5)
+    assert torch.equal(eval_plain, dropping(batch)[0])
+    plain.train(), dropping.train()
+    torch.manual_seed(5)
+    train_plain = plain(batch)[0]
+    torch.manual_seed(5)
+    train_dropping = dropping(batch)[0]
+    assert not torch.equal(train_plain, train_dropping)
+    with pytest.raises(ValueError, match="instruction_dropout"):
+        dataclasses.replace(plain_config, instruction_dropout=1.0)
+
+
+# --- presets and the query period --------------------------------------------------------------
+
+@pytest.mark.parametrize("policy_name", POLICIES)
+def test_cpu_precise_is_the_cpu_preset_with_the_recipe_settings(policy_name):
+    cpu = PolicyConfig.preset(policy_name, "cpu")
+    precise = PolicyConfig.preset(policy_name, "cpu_precise")
+    changed = {f.name for f in dataclasses.fields(cpu) if getattr(cpu, f.name) != getattr(precise, f.name)}
+    assert changed == {"image_shift", "start_tolerance", "query_every"}
+    assert precise.query_every == min(25, cpu.features.chunk_size)
+    assert PolicyConfig.preset(policy_name, "paper").query_every == 1
+
+
+def test_query_every_must_fit_the_chunk():
+    config = _tiny_config("foam")
+    with pytest.raises(ValueError, match="query_every"):
+        dataclasses.replace(config, query_every=config.features.chunk_size + 1)
+    with pytest.raises(ValueError, match="query_every"):
+        dataclasses.replace(config, query_every=0)
+
+
 # --- instruction normalisation ---------------------------------------------------------------
 
 def test_instruction_stats_round_trip_and_centre_the_embedding():
@@ -277,7 +334,8 @@ def test_wrist_cameras_and_crop_flow_from_record_through_train_to_eval(recorded,
         "latent_dim", "n_encoder_layers", "n_posterior_layers")}
     overrides.update(features={"cameras": ["head", "left_wrist"], "image_size": [32, 40],
                                "chunk_size": 8, "crop": list(CROP)},
-                     image_shift=2, start_tolerance=0.02, instruction_norm=True)
+                     image_shift=2, start_tolerance=0.02, instruction_norm=True,
+                     instruction_dropout=0.3, query_every=4)
     result = train(TrainConfig(policy="foam", data=str(recorded[0].parent), out=str(tmp_path / "run"),
                                preset="cpu", steps=2, batch_size=2, val_fraction=0.0,
                                num_workers=0, policy_overrides=overrides))
@@ -288,6 +346,8 @@ def test_wrist_cameras_and_crop_flow_from_record_through_train_to_eval(recorded,
                    goal=OracleGoal(steps=10))
     assert run.results["config"]["cameras"] == ["head", "left_wrist"]
     assert run.results["tasks"][TASK]["trials"] == 1
+    # The query period the policy was trained for is evaluation's default.
+    assert run.results["config"]["query_every"] == 4
 
 
 def test_samples_before_the_robot_moves_target_the_chunk_that_starts_moving(recorded):

@@ -263,7 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("policy-info", help="build a policy without data and print its parameter counts")
     p.add_argument("policy", help="foam, foam_no_fa, gimg_act, mt_act or baku")
-    p.add_argument("--preset", default="paper", choices=["paper", "cpu"])
+    p.add_argument("--preset", default="paper", choices=["paper", "cpu", "cpu_precise"])
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_policy_info)
 
@@ -271,7 +271,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", required=True, help="foam, foam_no_fa, gimg_act, mt_act or baku")
     p.add_argument("--data", required=True, help="folder of .hdf5 episodes")
     p.add_argument("--out", required=True, help="run folder (checkpoints, logs)")
-    p.add_argument("--preset", default="paper", choices=["paper", "cpu"])
+    p.add_argument("--preset", default="paper", choices=["paper", "cpu", "cpu_precise"])
     p.add_argument("--steps", type=int, default=10_000, help="total optimizer steps, counting before a resume")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--grad-accum", type=int, default=1, help="micro-batches per optimizer step")
@@ -311,7 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--render-size", type=parse_size, default=None, help="HxW the camera renders at (default: the size the training episodes were recorded at)")
     p.add_argument("--agg-range", type=int, default=100, help="temporal aggregation range r")
     p.add_argument("--agg-lambda", type=float, default=0.01, help="aggregation weight exp(-lambda*i)")
-    p.add_argument("--query-every", type=int, default=1, help="query the policy every N steps")
+    p.add_argument("--query-every", type=int, default=None, help="query the policy every N steps (default: the checkpoint's query_every, 1 unless its preset says otherwise)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--videos", type=int, default=4, help="episodes to write as mp4")

@@ -456,7 +456,7 @@ def evaluate(
     goal_source: str | Path | None = None,
     agg_range: int = 100,
     agg_lambda: float = 0.01,
-    query_every: int = 1,
+    query_every: int | None = None,
     seed: int = 0,
     workers: int = 1,
     videos: int = 4,
@@ -478,7 +478,8 @@ def evaluate(
         goal: goal provider: "oracle", "none", "recorded", "generated" or an instance. A
             policy without a goal input ignores it (its results say goal "none").
         goal_source: the episodes of ``recorded`` or the model of ``generated``.
-        agg_range, agg_lambda, query_every: temporal aggregation (r, lambda) and query period.
+        agg_range, agg_lambda, query_every: temporal aggregation (r, lambda) and query period;
+            query_every None takes the checkpoint's (``PolicyConfig.query_every``).
         seed: trial ``i`` runs seed ``EVAL_SEED_BASE + seed + i``.
         workers: processes rolling out in parallel.
         videos: how many rollouts to save as mp4 (spread over tasks first).
@@ -506,6 +507,8 @@ def evaluate(
     config = PolicyConfig.from_json((checkpoint / "config.json").read_text())
     if render_size is None:
         render_size = recorded_image_size(checkpoint)
+    if query_every is None:
+        query_every = config.query_every
     specs = select_tasks(list(tasks))
     if not specs:
         raise ValueError("no tasks to evaluate")

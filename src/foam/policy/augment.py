@@ -36,3 +36,18 @@ def random_shift(
     if goal_image is None:
         return shifted, None
     return shifted[:, :n_cameras].contiguous(), shifted[:, n_cameras].contiguous()
+
+
+def drop_instructions(
+    embedding: torch.Tensor, probability: float, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """Zero each sample's instruction embedding (B, D) with ``probability``.
+
+    A sample without its instruction can only be solved from the goal image, so the policy
+    must learn to read the goal; one with it keeps the language path. Draws come from
+    ``generator`` (default: torch's global generator, seeded and checkpointed by the trainer).
+    """
+    if probability <= 0:
+        return embedding
+    keep = torch.rand(embedding.shape[0], 1, generator=generator, device=embedding.device) >= probability
+    return embedding * keep.to(embedding.dtype)

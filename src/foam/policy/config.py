@@ -14,7 +14,7 @@ from collections.abc import Mapping
 from typing import Any
 
 POLICIES = ("foam", "foam_no_fa", "gimg_act", "mt_act", "baku")
-PRESETS = ("paper", "cpu")
+PRESETS = ("paper", "cpu", "cpu_precise")
 LANGUAGE_EMBEDDING_DIM = 384  # all-MiniLM-L6-v2
 
 _CHOICES = {
@@ -160,6 +160,16 @@ class PolicyConfig:
             and divide by their RMS spread (stats.json keeps both). MiniLM puts "left" and
             "right" 0.96 apart in cosine, and 91% of an embedding's length is shared by all
             tasks: centring and scaling make the differences the projection sees large.
+        instruction_dropout: in training, the probability that a sample's instruction
+            embedding (as the network sees it, after instruction_norm) is zeroed, so that the
+            goal image alone must say what to do; a goal-conditioned policy then has a path
+            that does not depend on knowing the instruction's words (unseen tasks). 0 = off.
+
+        query_every: the query period evaluation uses unless told otherwise: each chunk runs
+            this many steps (blended by temporal aggregation) before the next query. A policy
+            that learned a slow start from rest can stay at rest when re-queried every step
+            (docs/cpu_recipe.md), so the period belongs to the trained policy, like LeRobot's
+            ``n_action_steps``; 1 to chunk_size.
 
         lr: AdamW learning rate of everything but the image backbone.
         backbone_lr: AdamW learning rate of the image backbone(s).
@@ -208,6 +218,8 @@ class PolicyConfig:
     image_shift: int = 0
     start_tolerance: float = 0.0
     instruction_norm: bool = False
+    instruction_dropout: float = 0.0
+    query_every: int = 1
 
     lr: float = 1e-5
     backbone_lr: float = 1e-5
@@ -244,6 +256,10 @@ class PolicyConfig:
             self._reject("start_tolerance", "need radians >= 0")
         if not isinstance(self.image_shift, int) or self.image_shift < 0:
             self._reject("image_shift", "need an integer number of pixels >= 0")
+        if not isinstance(self.query_every, int) or not 1 <= self.query_every <= self.features.chunk_size:
+            self._reject("query_every", f"need an integer in [1, chunk_size={self.features.chunk_size}]")
+        if not 0.0 <= self.instruction_dropout < 1.0:
+            self._reject("instruction_dropout", "need a probability 0 <= p < 1")
         if not 0.0 <= self.dropout < 1.0:
             self._reject("dropout", "need 0 <= dropout < 1")
         non_negative = (
@@ -329,7 +345,9 @@ class PolicyConfig:
 
     @classmethod
     def preset(cls, policy: str, preset: str = "paper") -> PolicyConfig:
-        """The named policy at the "paper" (reference) or "cpu" (2-core budget) preset.
+        """The named policy at the "paper" (reference), "cpu" (2-core budget) or
+        "cpu_precise" (the cpu preset plus docs/cpu_recipe.md's training and evaluation
+        settings for the precise block tasks) preset.
 
         Change cameras or image size to the data's with ``dataclasses.replace``.
         """
@@ -338,8 +356,12 @@ class PolicyConfig:
         if preset not in PRESETS:
             raise ValueError(f"unknown preset {preset!r}; known presets: {', '.join(PRESETS)}")
         config = cls(policy=policy, **_PAPER_DIFFERENCES[policy])
-        if preset == "cpu":
+        if preset in ("cpu", "cpu_precise"):
             config = dataclasses.replace(config, **_CPU_DIFFERENCES[config.trunk])
+        if preset == "cpu_precise":
+            # BAKU's 10-step chunks cap its period at 10.
+            query_every = min(_CPU_PRECISE_DIFFERENCES["query_every"], config.features.chunk_size)
+            config = dataclasses.replace(config, **{**_CPU_PRECISE_DIFFERENCES, "query_every": query_every})
         return config
 
 
@@ -385,9 +407,6 @@ _PAPER_DIFFERENCES: dict[str, dict[str, Any]] = {
 # tens of samples/s. Dropout is off: tens of minutes on CPU see less than an epoch, and its
 # masks over k x k attention maps cost a fifth of a step. No ImageNet weights are assumed
 # offline, hence a trainable goal encoder shared with the observations.
-# The precise block tasks need more than the preset (docs/cpu_recipe.md): a workspace crop
-# (the scene's setting), a random shift, start alignment, more data and chunks executed
-# 25 steps open-loop at evaluation; those are flags, measured there, not yet preset values.
 _CPU_COMMON: dict[str, Any] = {
     "features": PolicyFeatures(image_size=(96, 128), chunk_size=100),
     "backbone_width": 16,
@@ -411,4 +430,14 @@ _CPU_DIFFERENCES: dict[str, dict[str, Any]] = {
     },
     # BAKU's trunk is already small and sees four tokens; only inputs and backbone shrink.
     "causal": {**_CPU_COMMON, "features": PolicyFeatures(image_size=(96, 128), chunk_size=10)},
+}
+
+# cpu_precise: what docs/cpu_recipe.md measured on Pick Color Blocks on top of the cpu preset.
+# The workspace crop and input size are not here: they depend on where the scenarios' props
+# sit in the head frame (the table crop cuts off the cabinet's top drawer), so the recipe
+# sets them per benchmark subset with --set features.crop=... features.image_size=....
+_CPU_PRECISE_DIFFERENCES: dict[str, Any] = {
+    "image_shift": 4,
+    "start_tolerance": 0.02,
+    "query_every": 25,
 }

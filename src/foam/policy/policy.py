@@ -32,7 +32,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from foam.policy.config import LANGUAGE_EMBEDDING_DIM, PolicyConfig, PolicyFeatures
-from foam.policy.augment import random_shift
+from foam.policy.augment import drop_instructions, random_shift
 from foam.policy.core import PolicyCore
 
 CONFIG_FILE = "config.json"
@@ -194,12 +194,16 @@ class FoamPolicy(nn.Module):
         action_pad = batch["action_pad"]
         target = self.normalize_action(batch["action"])
         images, goal_image = batch["images"], batch.get("goal_image")
-        if c.image_shift and self.training:
-            images, goal_image = random_shift(images, goal_image, c.image_shift)
+        instruction = self.normalize_instruction(batch.get("instruction_embedding"))
+        if self.training:
+            if c.image_shift:
+                images, goal_image = random_shift(images, goal_image, c.image_shift)
+            if c.instruction_dropout and instruction is not None:
+                instruction = drop_instructions(instruction, c.instruction_dropout)
         output = self.core(
             images=images,
             qpos=self.normalize_qpos(batch["qpos"]),
-            instruction=self.normalize_instruction(batch.get("instruction_embedding")),
+            instruction=instruction,
             goal_image=goal_image,
             actions=None if prior_latent else target,
             action_pad=action_pad,
