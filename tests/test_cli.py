@@ -10,7 +10,7 @@ from foam.cli import main
 def test_tasks_json(capsys):
     assert main(["tasks", "--json"]) == 0
     tasks = json.loads(capsys.readouterr().out)
-    assert len(tasks) == 18
+    assert len(tasks) == 58
     assert {"name", "scenario", "category", "arms", "instruction"} <= set(tasks[0])
 
 

@@ -7,9 +7,24 @@ import foam
 from foam.sim.rollout import run_expert_episode
 
 SEEDS = (7, 8, 9)
+PER_SCENARIO = 8
 
 
-@pytest.mark.parametrize("task", [t.name for t in foam.tasks()])
+def _sampled_tasks() -> list[str]:
+    """Every task of scenarios with up to 8 tasks; of larger grids, 8 spread over the grid
+    (stride n/8, shifted one along per pick, so Cover Markers' 8 hit each arm 4 times and each
+    colour and marker twice). The 50-seed expert table in docs/benchmark.md covers every task."""
+    by_scenario: dict[str, list[str]] = {}
+    for task in foam.tasks():
+        by_scenario.setdefault(task.scenario, []).append(task.name)
+    out = []
+    for names in by_scenario.values():
+        stride = max(len(names) // PER_SCENARIO, 1)
+        out += names if stride == 1 else [names[i * stride + i % stride] for i in range(PER_SCENARIO)]
+    return out
+
+
+@pytest.mark.parametrize("task", _sampled_tasks())
 def test_expert_solves_task(task):
     env = foam.make(task, cameras=())
     episodes = [run_expert_episode(env, seed) for seed in SEEDS]
