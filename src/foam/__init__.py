@@ -1,7 +1,8 @@
 """FoAM: foresight-augmented multi-task imitation learning — benchmark, data, policies.
 
-The public API: ``tasks()``, ``make(name, **options)``, ``expert(env)``; every task is also a
-gymnasium id ``foam/<task>``. Importing foam loads neither torch nor diffusers.
+The public API: ``tasks()``, ``make(name, **options)``, ``expert(env)``,
+``register_scenario(...)`` (docs/custom_scenario.md); every task is also a gymnasium id
+``foam/<task>``. Importing foam loads neither torch nor diffusers.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ from foam.sim.render import ensure_gl_backend
 
 ensure_gl_backend()  # must precede the first `import mujoco`
 
-from foam.sim.registry import get_task, register_gymnasium, select_tasks  # noqa: E402
+from foam.sim.registry import get_task, register_gymnasium, register_scenario, select_tasks  # noqa: E402
 from foam.sim.registry import tasks as _registry_tasks  # noqa: E402
 
 __version__ = "0.1.0"
@@ -40,6 +41,9 @@ def expert(env, action_noise: float = 0.0, noise_seed: int | None = None):
     return Expert(env.sim, plan, action_noise=action_noise, noise_seed=noise_seed)
 
 
-register_gymnasium()
+try:
+    register_gymnasium()
+except ImportError:
+    pass  # a broken scenario plugin: named, with its fix, where tasks are first used (foam tasks)
 
-__all__ = ["__version__", "tasks", "make", "expert", "get_task", "select_tasks"]
+__all__ = ["__version__", "tasks", "make", "expert", "get_task", "select_tasks", "register_scenario"]

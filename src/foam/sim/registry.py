@@ -1,10 +1,20 @@
-"""The task registry: the scenario modules from a literal list, expanded into TaskSpecs."""
+"""The task registry: the scenario modules from a literal list, expanded into TaskSpecs.
+
+Scenarios from outside the package join it three ways (docs/custom_scenario.md): an installed
+package's entry point in the ``foam.scenarios`` group, the ``FOAM_SCENARIOS`` environment
+variable (comma-separated module names or ``.py`` paths, which spawned worker processes
+inherit), or ``register_scenario`` in the running process.
+"""
 
 from __future__ import annotations
 
 import difflib
 import importlib
+import importlib.util
+import os
+import sys
 from functools import lru_cache
+from pathlib import Path
 
 from foam.sim.scenario import CATEGORIES, Scenario, TaskSpec
 
@@ -18,14 +28,67 @@ SCENARIO_MODULES: tuple[str, ...] = (
 )
 
 
+ENTRY_POINT_GROUP = "foam.scenarios"
+ENV_VAR = "FOAM_SCENARIOS"
+# Scenarios given to register_scenario in this process, in registration order.
+_REGISTERED: dict[str, Scenario] = {}
+
+
+def _import_source(source: str) -> object:
+    """A module by dotted name, or by file path when ``source`` ends in ``.py``."""
+    try:
+        if source.endswith(".py"):
+            path = Path(source).expanduser().resolve()
+            name = f"foam_user_scenarios.{path.stem}"
+            if name not in sys.modules:
+                spec = importlib.util.spec_from_file_location(name, path)
+                if spec is None or not path.is_file():
+                    raise FileNotFoundError(f"no such file {path}")
+                module = importlib.util.module_from_spec(spec)
+                sys.modules[name] = module
+                spec.loader.exec_module(module)  # type: ignore[union-attr]
+            return sys.modules[name]
+        return importlib.import_module(source)
+    except Exception as error:
+        sys.modules.pop(f"foam_user_scenarios.{Path(source).stem}", None)
+        raise ImportError(f"cannot load scenario module {source!r} ({type(error).__name__}: {error}); "
+                          f"fix the module or remove it from {ENV_VAR}") from None
+
+
+def _as_scenarios(obj: object, source: str) -> list[Scenario]:
+    """A module's SCENARIOS, a Scenario, or a sequence of them."""
+    obj = getattr(obj, "SCENARIOS", obj)
+    items = [obj] if isinstance(obj, Scenario) else list(obj) if isinstance(obj, (list, tuple)) else None
+    if not items or not all(isinstance(item, Scenario) for item in items):
+        raise ImportError(f"scenario source {source!r} gives no Scenario: export SCENARIOS = (Scenario(...), ...)")
+    return items
+
+
+def _plugin_scenarios() -> list[tuple[str, Scenario]]:
+    from importlib.metadata import entry_points
+
+    out = []
+    for entry in entry_points(group=ENTRY_POINT_GROUP):
+        try:
+            loaded = entry.load()
+        except Exception as error:
+            raise ImportError(f"cannot load the {ENTRY_POINT_GROUP!r} entry point {entry.name} = {entry.value!r} "
+                              f"({type(error).__name__}: {error}); fix or uninstall the package") from None
+        out += [(entry.value, scenario) for scenario in _as_scenarios(loaded, entry.value)]
+    for source in filter(None, (part.strip() for part in os.environ.get(ENV_VAR, "").split(","))):
+        out += [(source, scenario) for scenario in _as_scenarios(_import_source(source), source)]
+    return out
+
+
 @lru_cache(maxsize=1)
 def _scenarios() -> dict[str, Scenario]:
+    found = [(name, s) for name in SCENARIO_MODULES for s in importlib.import_module(name).SCENARIOS]
+    found += _plugin_scenarios() + [("register_scenario", s) for s in _REGISTERED.values()]
     out: dict[str, Scenario] = {}
-    for module_name in SCENARIO_MODULES:
-        for scenario in importlib.import_module(module_name).SCENARIOS:
-            if scenario.name in out:
-                raise RuntimeError(f"scenario {scenario.name!r} is defined twice (in {module_name})")
-            out[scenario.name] = scenario
+    for source, scenario in found:
+        if scenario.name in out and out[scenario.name] is not scenario:
+            raise RuntimeError(f"scenario {scenario.name!r} is defined twice (again in {source}); rename one")
+        out[scenario.name] = scenario
     return out
 
 
@@ -43,6 +106,68 @@ def _tasks() -> dict[str, TaskSpec]:
             out[task.name] = task
             instructions[task.instruction] = task.name
     return out
+
+
+def _refresh() -> None:
+    _scenarios.cache_clear()
+    _tasks.cache_clear()
+
+
+def _env_sources() -> list[str]:
+    return [part.strip() for part in os.environ.get(ENV_VAR, "").split(",") if part.strip()]
+
+
+def register_scenario(source: Scenario | str) -> list[TaskSpec]:
+    """Add a scenario to the registry and gymnasium; returns its tasks.
+
+    ``source`` is a ``Scenario`` (this process only) or a module name or ``.py`` path exporting
+    ``SCENARIOS``, which is appended to ``FOAM_SCENARIOS`` so that worker processes spawned
+    later (record, eval with several workers) load it too.
+    """
+    env_before, registered_before = os.environ.get(ENV_VAR), dict(_REGISTERED)
+    if isinstance(source, Scenario):
+        if source.name in _scenarios() and _scenarios()[source.name] is not source:
+            raise ValueError(f"a scenario named {source.name!r} already exists; give yours another name")
+        _REGISTERED[source.name] = source
+        names = {source.name}
+    else:
+        names = {scenario.name for scenario in _as_scenarios(_import_source(source), source)}
+        if source not in _env_sources():
+            os.environ[ENV_VAR] = ",".join([*_env_sources(), source])
+    _refresh()
+    try:
+        _tasks()  # a clash of scenario names, task names or instructions fails here
+    except (RuntimeError, ImportError):
+        _REGISTERED.clear()
+        _REGISTERED.update(registered_before)
+        if env_before is None:
+            os.environ.pop(ENV_VAR, None)
+        else:
+            os.environ[ENV_VAR] = env_before
+        _refresh()
+        raise
+    register_gymnasium()
+    return [task for task in tasks() if task.scenario in names]
+
+
+def unregister_scenario(name: str) -> None:
+    """Remove a scenario added by ``register_scenario`` (tests, notebooks)."""
+    import gymnasium
+
+    scenario = get_scenario(name)
+    if _REGISTERED.pop(name, None) is None:
+        providers = [src for src in _env_sources()
+                     if name in {s.name for s in _as_scenarios(_import_source(src), src)}]
+        if not providers:
+            raise ValueError(f"scenario {name!r} was not added with register_scenario")
+        kept = [src for src in _env_sources() if src not in providers]
+        if kept:
+            os.environ[ENV_VAR] = ",".join(kept)
+        else:
+            os.environ.pop(ENV_VAR)
+    for task in scenario.tasks():
+        gymnasium.registry.pop(f"foam/{task.name}", None)
+    _refresh()
 
 
 def _unknown(kind: str, name: str, known: list[str]) -> ValueError:
