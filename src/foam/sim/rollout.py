@@ -75,10 +75,11 @@ class ExpertReport:
     max_tracking_error: float
     rms_tracking_error: float
     failures: list[dict] = field(default_factory=list)
+    mean_steps_to_success: float | None = None
 
     def summary(self) -> dict:
         return {"task": self.task, "episodes": self.episodes, "successes": self.successes,
-                "success_rate": self.success_rate}
+                "success_rate": self.success_rate, "mean_steps_to_success": self.mean_steps_to_success}
 
 
 def _episodes_worker(args: tuple[str, list[int], dict]) -> list[ExpertEpisode]:
@@ -114,4 +115,6 @@ def expert_report(task: str, episodes: int, seed: int = 0, workers: int = 1, env
         task=task, episodes=len(results), successes=successes, success_rate=successes / max(len(results), 1),
         max_tracking_error=max(r.max_tracking_error for r in results),
         rms_tracking_error=float(np.sqrt(np.mean([r.rms_tracking_error**2 for r in results]))),
-        failures=[asdict(r) for r in results if not r.success])
+        failures=[asdict(r) for r in results if not r.success],
+        mean_steps_to_success=(float(np.mean([r.steps_to_success for r in results if r.success]))
+                               if successes else None))
