@@ -189,12 +189,7 @@ def cmd_eval(args: argparse.Namespace) -> None:
                           agg_lambda=args.agg_lambda, query_every=args.query_every, seed=args.seed,
                           workers=args.workers, videos=args.videos, disturbance=args.disturbance, bf16=args.bf16,
                           goal_source=args.goal_source, max_steps=args.max_steps, render_size=args.render_size)
-    if args.json:
-        print(json.dumps(evaluation.results))
-        return
-    print(f"wrote {evaluation.results_json}\nwrote {evaluation.results_md}\nwrote {evaluation.plot}")
-    for video in evaluation.videos:
-        print(f"wrote {video}")
+    print(json.dumps(evaluation.results) if args.json else evaluation.summary())
 
 
 def cmd_demo(args: argparse.Namespace) -> None:
@@ -327,16 +322,24 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line(error: BaseException) -> str:
+    # Some messages list several problems on their own lines; the contract is one line.
+    return "; ".join(line.strip() for line in str(error).splitlines() if line.strip())
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     started = time.time()
     from foam.data.record import RecordError
+    from foam.errors import InputFileError
 
     try:
         status = args.func(args)
-    except (UsageError, ValueError, FileNotFoundError, FileExistsError, RecordError, ImportError) as error:
-        print(f"foam {args.command}: error: {error}", file=sys.stderr)
+    # InputFileError (a damaged or wrong file: it names the file and the fix) is a ValueError;
+    # OSError covers a full disk or a refused permission while writing.
+    except (InputFileError, UsageError, ValueError, OSError, RecordError, ImportError) as error:
+        print(f"foam {args.command}: error: {_one_line(error)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"foam {args.command}: interrupted after {time.time() - started:.0f} s", file=sys.stderr)

@@ -48,6 +48,7 @@ from typing import Any
 import numpy as np
 
 from foam.data.episode import GOAL_CAMERA
+from foam.errors import CHECKPOINT_FIX, InputFileError, reading
 from foam.goal.providers import GoalProvider, NoGoal, make_goal_provider
 from foam.sim.disturbance import Disturbance, make_disturbance
 
@@ -58,6 +59,7 @@ __all__ = [
     "INSTRUCTIONS_FILE",
     "EpisodeJob",
     "Evaluation",
+    "checkpoint_step",
     "episode_seeds",
     "evaluate",
     "resolve_checkpoint",
@@ -85,8 +87,15 @@ def recorded_image_size(checkpoint: Path) -> tuple[int, int] | None:
     path = checkpoint / DATASET_FILE
     if not path.is_file():
         return None
-    height, width = json.loads(path.read_text())["image_size"]
-    return int(height), int(width)
+    with reading(path, CHECKPOINT_FIX):
+        height, width = json.loads(path.read_text())["image_size"]
+        return int(height), int(width)
+
+
+def checkpoint_step(checkpoint: Path) -> int | None:
+    """The training step of a checkpoint folder, None when its name is not one (the trainer
+    names each folder by its step, e.g. ``002500``)."""
+    return int(checkpoint.name) if checkpoint.name.isdigit() else None
 
 
 def resolve_checkpoint(path: str | Path) -> Path:
@@ -101,8 +110,13 @@ def resolve_checkpoint(path: str | Path) -> Path:
     last = path / "checkpoints" / "last"
     if last.is_dir():
         return last.resolve()
+    if last.is_symlink():  # a link whose step folder is gone
+        raise InputFileError(last, f"points to {os.readlink(last)}, which does not exist",
+                             "point it at an existing step folder (ln -sfn STEP "
+                             f"{last}) or pick a checkpoint folder")
     if last.is_file():
-        target = path / "checkpoints" / last.read_text().strip()
+        with reading(last, "point it at an existing step folder or pick a checkpoint folder"):
+            target = path / "checkpoints" / last.read_text().strip()
         if (target / "config.json").is_file():
             return target
         raise FileNotFoundError(f"{last} names {target}, which is not a checkpoint folder")
@@ -290,6 +304,10 @@ class _Roller:
             writer = VideoWriter(self.settings.video_dir / name)
         try:
             self._rollout(job, record, writer)
+        except InputFileError:  # a damaged input (a goal episode) fails every later rollout too
+            if writer is not None:
+                writer.discard()
+            raise
         except Exception as error:  # a crashed rollout is a failed episode; the run goes on
             record["success"] = False
             record["reason"] = (f"rollout raised {type(error).__name__} at step "
@@ -432,7 +450,9 @@ class Evaluation:
 
     def summary(self) -> str:
         """A few lines for the command line: overall and per-task success, the files."""
-        lines = []
+        from foam.report import run_label
+
+        lines = [f"{run_label(self.results['config'])}:"]
         for group, entry in self.results["overall"].items():
             low, high = entry["ci95"]
             lines.append(f"{group}: {entry['success_rate']:.1%} [{low:.1%}, {high:.1%}] over "
@@ -495,7 +515,7 @@ def evaluate(
         progress: called with each finished episode's record.
     """
     from foam import __version__
-    from foam.policy.config import PolicyConfig
+    from foam.policy.policy import check_checkpoint
     from foam.report import build_results, plot_category_bars, write_results
     from foam.sim.registry import select_tasks, tasks as all_tasks
 
@@ -504,7 +524,11 @@ def evaluate(
                          f"got workers={workers}, threads={threads}, videos={videos}, "
                          f"max_steps={max_steps}")
     checkpoint = resolve_checkpoint(checkpoint)
-    config = PolicyConfig.from_json((checkpoint / "config.json").read_text())
+    # Every file of the checkpoint is checked here, before any output or worker exists: a
+    # damaged one is one error naming it, not a traceback from each worker.
+    config = check_checkpoint(checkpoint)
+    if config.uses_language:
+        _load_instructions(checkpoint)
     if render_size is None:
         render_size = recorded_image_size(checkpoint)
     if query_every is None:
@@ -552,6 +576,7 @@ def evaluate(
     run_config = {
         "checkpoint": str(checkpoint),
         "policy": config.policy,
+        "step": checkpoint_step(checkpoint),
         "image_size": list(config.features.image_size),
         "cameras": list(config.features.cameras),
         "chunk_size": config.features.chunk_size,

@@ -39,6 +39,7 @@ __all__ = [
     "category_table",
     "plot_category_bars",
     "results_markdown",
+    "run_label",
     "validate_results",
     "wilson_interval",
     "write_results",
@@ -351,13 +352,23 @@ def category_table(rows: Mapping[str, Mapping[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def run_label(config: Mapping[str, Any]) -> str:
+    """What a reader calls the evaluated policy: ``"foam @ 2500"`` from the config's ``policy``
+    and ``step``; the policy alone without a step, the checkpoint without a policy."""
+    policy, step = config.get("policy"), config.get("step")
+    if policy is None:
+        return str(config.get("checkpoint", "policy"))
+    return f"{policy} @ {step}" if step is not None else str(policy)
+
+
 def results_markdown(results: Mapping[str, Any], label: str | None = None) -> str:
     """results.md: the Table I row, then one row per task, then the config.
 
-    ``label`` names the row; by default the config's ``checkpoint``.
+    ``label`` names the row; by default :func:`run_label` of the config (the checkpoint's
+    path stays in the config block).
     """
     config = results["config"]
-    label = label if label is not None else str(config.get("checkpoint", "policy"))
+    label = label if label is not None else run_label(config)
     counts = ", ".join(
         f"{category} {summary['tasks']}" for category, summary in results["categories"].items()
     )
@@ -413,7 +424,7 @@ def plot_category_bars(results: Mapping[str, Any], path: str | os.PathLike[str])
     axes.set_ylim(0, 118)  # headroom for the labels above a 100% interval
     axes.set_yticks(range(0, 101, 20))
     axes.set_ylabel("success rate (%)")
-    axes.set_title(f"{results['config'].get('checkpoint', 'policy')}: success, 95% Wilson CI")
+    axes.set_title(f"{run_label(results['config'])}: success, 95% Wilson CI")
     for index, (rate, (_, summary)) in enumerate(zip(rates, bars)):
         # Above the interval's upper end, so the error bar never crosses the text.
         axes.annotate(f"{rate:.1f}%\n{summary['tasks']} task(s)",

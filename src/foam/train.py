@@ -30,6 +30,7 @@ forked, fixed-seed RNG, so evaluating more or less often never changes training.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -51,6 +52,7 @@ from torch.utils.data import DataLoader, Sampler, default_collate
 from foam.data.dataset import EpisodeDataset, ResumableSampler, default_cache_dir, split_episodes
 from foam.data.episode import DatasetInfo, describe_episodes, episode_files, read_info
 from foam.data.stats import load_or_compute_stats
+from foam.errors import RESUME_FIX, InputFileError, reading
 from foam.policy.config import POLICIES, PRESETS, PolicyConfig, PolicyFeatures, from_mapping
 from foam.policy.language import InstructionTable
 from foam.policy.policy import (
@@ -448,8 +450,11 @@ class _Run:
         self.split = {"train": [p.name for p in train_files], "val": [p.name for p in val_files]}
 
         if self.resume_from is not None:
-            self.instruction_table = InstructionTable.load(self.resume_from / INSTRUCTIONS_FILE)
-            stats_data = json.loads((self.resume_from / STATS_FILE).read_text())
+            with _reading_state(self.resume_from / INSTRUCTIONS_FILE):
+                self.instruction_table = InstructionTable.load(self.resume_from / INSTRUCTIONS_FILE)
+            with _reading_state(self.resume_from / STATS_FILE):
+                stats_data = json.loads((self.resume_from / STATS_FILE).read_text())
+                NormalizationStats.from_dict(stats_data)
         elif self.instruction_table is None:
             self.instruction_table = InstructionTable.build(read_info(p).instruction for p in files)
         features = self.policy_config.features
@@ -502,7 +507,12 @@ class _Run:
 
     def _load_state(self, checkpoint: Path) -> None:
         state_dir = checkpoint / TRAINING_STATE_DIR
-        state = json.loads((state_dir / STATE_FILE).read_text())
+        with _reading_state(state_dir / STATE_FILE):
+            state = json.loads((state_dir / STATE_FILE).read_text())
+            sampler = {key: int(state["sampler"][key])
+                       for key in ("seed", "num_samples", "epoch", "position")}
+            state = {"split": state["split"], "world_size": int(state["world_size"]),
+                     "sampler": sampler, "step": int(state["step"])}
         if state["split"] != self.split:
             raise ResumeMismatchError(
                 f"cannot resume {self.out}: the episodes in {self.config.data} split differently "
@@ -514,13 +524,18 @@ class _Run:
                 f"cannot resume {self.out}: it was trained on {state['world_size']} processes, "
                 f"this run has {self.accelerator.num_processes}; the batch per step would change"
             )
-        self.policy.core.load_state_dict(load_file(checkpoint / WEIGHTS_FILE))
+        # Nothing is written before this returns (the run log opens after), so a damaged file
+        # stops the resume with the run folder as it was.
+        with _reading_state(checkpoint / WEIGHTS_FILE):
+            self.policy.core.load_state_dict(load_file(checkpoint / WEIGHTS_FILE))
         _load_optimizer(self.optimizer, state_dir, self.device)
-        self.scheduler.load_state_dict(json.loads((state_dir / SCHEDULER_FILE).read_text()))
+        with _reading_state(state_dir / SCHEDULER_FILE):
+            self.scheduler.load_state_dict(json.loads((state_dir / SCHEDULER_FILE).read_text()))
         self.stream.load_state_dict(state["sampler"])
-        self.start_step = int(state["step"])
+        self.start_step = state["step"]
         rank_file = state_dir / f"rng_state_{self.accelerator.process_index}.json"
-        _set_rng_state(json.loads(rank_file.read_text()), self.device)
+        with _reading_state(rank_file):
+            _set_rng_state(json.loads(rank_file.read_text()), self.device)
 
     # The loop -------------------------------------------------------------------------------
 
@@ -791,6 +806,11 @@ def _check_out_dir(out: Path, resume: bool) -> Path | None:
             )
         return None
     if last is None:
+        link = out / CHECKPOINTS_DIR / LAST
+        if link.is_symlink():  # its step folder is gone
+            raise InputFileError(link, f"points to {os.readlink(link)}, which does not exist",
+                                 "point it at an existing step folder (ln -sfn STEP "
+                                 f"{link}) and resume from there")
         raise FileNotFoundError(
             f"nothing to resume in {out}: no {CHECKPOINTS_DIR}/{LAST}; drop --resume to start a run"
         )
@@ -802,12 +822,14 @@ def _last_checkpoint(out: Path) -> Path | None:
     if last.is_dir():  # the link
         return last.resolve()
     if last.is_file():  # where links were refused
-        return out / CHECKPOINTS_DIR / last.read_text().strip()
+        with _reading_state(last):
+            return out / CHECKPOINTS_DIR / last.read_text().strip()
     return None
 
 
 def _check_same_run(config: TrainConfig, checkpoint: Path) -> None:
-    saved = TrainConfig.from_dict(json.loads((checkpoint / TRAIN_CONFIG_FILE).read_text()))
+    with _reading_state(checkpoint / TRAIN_CONFIG_FILE):
+        saved = TrainConfig.from_dict(json.loads((checkpoint / TRAIN_CONFIG_FILE).read_text()))
     differences = [
         f"{f.name}={getattr(saved, f.name)!r} (now {getattr(config, f.name)!r})"
         for f in dataclasses.fields(TrainConfig)
@@ -821,7 +843,8 @@ def _check_same_run(config: TrainConfig, checkpoint: Path) -> None:
 
 
 def _check_same_policy(policy_config: PolicyConfig, checkpoint: Path) -> None:
-    saved = json.loads((checkpoint / CONFIG_FILE).read_text())
+    with _reading_state(checkpoint / CONFIG_FILE):
+        saved = dict(json.loads((checkpoint / CONFIG_FILE).read_text()))
     now = policy_config.to_dict()
     differences = [f"{k}={saved.get(k)!r} (now {now.get(k)!r})"
                    for k in sorted(set(saved) | set(now)) if saved.get(k) != now.get(k)]
@@ -834,6 +857,18 @@ def _check_same_policy(policy_config: PolicyConfig, checkpoint: Path) -> None:
 
 # --------------------------------------------------------------------------------------------
 # Checkpoint files
+
+
+@contextlib.contextmanager
+def _reading_state(path: Path) -> Iterator[None]:
+    """:func:`foam.errors.reading` with the resume fix, also over readers that name their own."""
+    try:
+        with reading(path, RESUME_FIX):
+            yield
+    except InputFileError as error:
+        if error.fix == RESUME_FIX:
+            raise
+        raise InputFileError(error.path, error.problem, RESUME_FIX) from error
 
 
 def _step_name(step: int) -> str:
@@ -880,18 +915,21 @@ def _save_optimizer(optimizer: torch.optim.Optimizer, directory: Path) -> None:
 def _load_optimizer(
     optimizer: torch.optim.Optimizer, directory: Path, device: torch.device
 ) -> None:
-    saved = json.loads((directory / OPTIMIZER_FILE).read_text())
+    with _reading_state(directory / OPTIMIZER_FILE):
+        saved = json.loads((directory / OPTIMIZER_FILE).read_text())
+        scalars, saved_groups = dict(saved["scalars"]), list(saved["param_groups"])
     state: dict[int, dict[str, Any]] = {}
     # safetensors names CPUs "cpu" only; accelerate's multi-process CPU device is "cpu:0".
     where = "cpu" if device.type == "cpu" else str(device)
-    flat = {**load_file(directory / OPTIMIZER_TENSORS, device=where), **saved["scalars"]}
-    for name, value in flat.items():
-        index, key = name.split(".", 1)
-        state.setdefault(int(index), {})[key] = value
-    # JSON turned tuples (AdamW's betas) into lists; "params" stays a list.
-    groups = [{k: tuple(v) if isinstance(v, list) and k != "params" else v for k, v in g.items()}
-              for g in saved["param_groups"]]
-    optimizer.load_state_dict({"state": state, "param_groups": groups})
+    with _reading_state(directory / OPTIMIZER_TENSORS):
+        flat = {**load_file(directory / OPTIMIZER_TENSORS, device=where), **scalars}
+        for name, value in flat.items():
+            index, key = name.split(".", 1)
+            state.setdefault(int(index), {})[key] = value
+        # JSON turned tuples (AdamW's betas) into lists; "params" stays a list.
+        groups = [{k: tuple(v) if isinstance(v, list) and k != "params" else v
+                   for k, v in g.items()} for g in saved_groups]
+        optimizer.load_state_dict({"state": state, "param_groups": groups})
 
 
 def _rng_state(device: torch.device) -> dict[str, Any]:
@@ -972,8 +1010,14 @@ def _truncate_log(path: Path, step: int) -> None:
     """Drop records after ``step``: a crashed run may have logged past its last checkpoint."""
     if not path.exists():
         return
-    kept = [line for line in path.read_text().splitlines()
-            if line.strip() and json.loads(line)["step"] <= step]
+    kept = []
+    for line in path.read_text(errors="replace").splitlines():
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:  # half a line: the crash came mid-write
+            continue
+        if isinstance(record, dict) and record.get("step", step + 1) <= step:
+            kept.append(line)
     temp = path.with_name(f".{path.name}.tmp")
     temp.write_text("".join(line + "\n" for line in kept))
     os.replace(temp, path)

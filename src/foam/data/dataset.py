@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import zlib
 from collections.abc import Iterator, Sequence
@@ -45,6 +46,8 @@ from foam.data.episode import (
     read_episode,
     read_info,
 )
+
+logger = logging.getLogger(__name__)
 
 CACHE_DIRNAME = ".foam_cache"
 # Bump when resize_frames changes: the version is part of every cache key.
@@ -160,8 +163,14 @@ def load_or_build_frame_cache(
     goals_path = cache_dir / f"goals-{height}x{width}-{key}.npy"
     if not (frames_path.exists() and goals_path.exists()):
         _build_frame_cache(files, cameras, image_size, frames_path, goals_path, crop)
-    frames = np.load(frames_path, mmap_mode="r")
-    goals = np.load(goals_path, mmap_mode="r")
+    try:
+        frames = np.load(frames_path, mmap_mode="r")
+        goals = np.load(goals_path, mmap_mode="r")
+    except (OSError, ValueError, EOFError) as error:  # a cache cut short (full disk, copy): rebuild
+        logger.warning("frame cache %s is damaged (%s); rebuilding it", frames_path.parent, error)
+        _build_frame_cache(files, cameras, image_size, frames_path, goals_path, crop)
+        frames = np.load(frames_path, mmap_mode="r")
+        goals = np.load(goals_path, mmap_mode="r")
     if in_memory is None:
         in_memory = frames.nbytes + goals.nbytes <= _available_memory() // 2
     if in_memory:

@@ -43,6 +43,8 @@ import h5py
 import hdf5plugin  # noqa: F401  (registers the Zstd filter so codec="zstd" files read)
 import numpy as np
 
+from foam.errors import InputFileError, first_line, reading
+
 FORMAT_VERSION = 1
 
 ARMS = ("left", "right")
@@ -75,6 +77,22 @@ _ZSTD_LEVEL = 3
 
 class EpisodeError(ValueError):
     """An episode file or in-memory episode that does not follow the schema."""
+
+
+class EpisodeFileError(InputFileError, EpisodeError):
+    """An episode file that cannot be read or breaks the schema; the fix names its folder."""
+
+    def __init__(self, path: str | Path, problem: str, fix: str | None = None):
+        super().__init__(path, problem, fix or _episode_fix(Path(path)))
+
+
+def _episode_fix(path: Path) -> str:
+    return f"re-record it or move it out of {path.parent} (`foam data check {path.parent}` lists every bad file)"
+
+
+def _reading(path: Path):
+    """Any failure to read ``path`` inside the block becomes an EpisodeFileError naming it."""
+    return reading(path, _episode_fix(path), EpisodeFileError)
 
 
 @dataclass
@@ -411,18 +429,21 @@ def files_fingerprint(files: Sequence[str | Path]) -> str:
 def read_episode(path: str | Path, load_images: bool = True, cameras: Sequence[str] | None = None) -> Episode:
     """Read one episode; ``load_images=False`` skips the videos (the goal image is still read).
 
-    Raises :class:`EpisodeError` naming the file when its layout breaks the schema.
+    Raises :class:`EpisodeFileError` naming the file and the fix when it cannot be read, its
+    layout breaks the schema, or qpos, qvel, action or the initial state hold NaN/inf.
     """
     path = Path(path)
-    with _open(path) as file:
+    with _open(path) as file, _reading(path):
         _raise_on_layout_problems(path, file)
         attrs = _read_attrs(file)
         images = file[IMAGES_GROUP]
         selected = list(images) if cameras is None else list(cameras)
         missing = [camera for camera in selected if camera not in images]
         if missing:
-            raise EpisodeError(f"{path}: no cameras {missing}; it has {list(images)}")
-        return Episode(
+            raise EpisodeFileError(path, f"no cameras {missing}; it has {list(images)}",
+                                   "record the episodes with those cameras (foam record --cameras) "
+                                   "or use the ones it has")
+        episode = Episode(
             task=attrs["task"],
             instruction=attrs["instruction"],
             scenario=attrs["scenario"],
@@ -437,12 +458,19 @@ def read_episode(path: str | Path, load_images: bool = True, cameras: Sequence[s
             goal_image=file[GOAL_IMAGE_KEY][()],
             extras={name: value for name, value in attrs.items() if name not in _CORE_ATTRS},
         )
+    # A NaN here would surface only as non-finite normalisation stats or a NaN loss, far from
+    # the file that holds it.
+    problems = _value_problems({QPOS_KEY: episode.qpos, QVEL_KEY: episode.qvel,
+                                ACTION_KEY: episode.action, INITIAL_STATE_KEY: episode.initial_state})
+    if problems:
+        raise EpisodeFileError(path, "; ".join(problems))
+    return episode
 
 
 def read_info(path: str | Path) -> EpisodeInfo:
     """Metadata of one episode file without reading its arrays."""
     path = Path(path)
-    with _open(path) as file:
+    with _open(path) as file, _reading(path):
         _raise_on_layout_problems(path, file)
         attrs = _read_attrs(file)
         images = file[IMAGES_GROUP]
@@ -510,7 +538,8 @@ def check_consistent(infos: Sequence[EpisodeInfo]) -> None:
 
 def iter_frames(path: str | Path, camera: str, batch_size: int = 32) -> Iterator[np.ndarray]:
     """Frames of one camera in order, ``batch_size`` at a time, so a whole video never sits in memory."""
-    with _open(Path(path)) as file:
+    path = Path(path)
+    with _open(path) as file, _reading(path):
         frames = file[f"{IMAGES_GROUP}/{camera}"]
         for start in range(0, frames.shape[0], batch_size):
             yield frames[start : start + batch_size]
@@ -532,11 +561,11 @@ def validate_episode(path: str | Path, deep: bool = False) -> list[str]:
     try:
         with _open(path) as file:
             problems = _file_problems(file, deep)
-    except EpisodeError as error:
-        return [str(error)]
+    except EpisodeFileError as error:
+        return [f"{path}: {error.problem}"]
     except (OSError, KeyError, ValueError, RuntimeError) as error:
         # h5py raises these for damaged chunks, headers or checksums past the superblock.
-        problems = [f"unreadable: {_first_line(error)}"]
+        problems = [f"unreadable: {first_line(error)}"]
     return [f"{path}: {problem}" for problem in problems]
 
 
@@ -560,17 +589,13 @@ def check_dir(directory: str | Path, deep: bool = False) -> DirReport:
 
 def _open(path: Path) -> h5py.File:
     if not path.is_file():
-        raise EpisodeError(f"{path}: no such file")
+        raise EpisodeFileError(path, "no such file", "check the path (`foam data check FOLDER` "
+                                                     "lists a folder's episodes)")
     try:
         return h5py.File(path, "r")
     except OSError as error:
-        reason = _first_line(error)
-        raise EpisodeError(f"{path}: unreadable HDF5 file (truncated or not HDF5): {reason}") from None
-
-
-def _first_line(error: BaseException) -> str:
-    text = str(error).strip()
-    return text.splitlines()[0] if text else type(error).__name__
+        reason = first_line(error)
+        raise EpisodeFileError(path, f"unreadable HDF5 file (truncated or not HDF5): {reason}") from None
 
 
 def _read_attrs(file: h5py.File) -> dict[str, Any]:
@@ -598,7 +623,7 @@ def _file_layouts(file: h5py.File) -> tuple[dict[str, _ArrayLayout], dict[str, _
 def _raise_on_layout_problems(path: Path, file: h5py.File) -> None:
     problems = _attribute_problems(_read_attrs(file)) + _layout_problems(*_file_layouts(file))
     if problems:
-        raise EpisodeError(f"{path}: " + "; ".join(problems))
+        raise EpisodeFileError(path, "; ".join(problems))
 
 
 def _file_problems(file: h5py.File, deep: bool) -> list[str]:
@@ -623,6 +648,6 @@ def _frame_read_problems(file: h5py.File) -> list[str]:
             try:
                 frames.read_direct(frame, np.s_[start])
             except OSError as error:
-                problems.append(f"/{IMAGES_GROUP}/{camera} frame {start} is unreadable: {_first_line(error)}")
+                problems.append(f"/{IMAGES_GROUP}/{camera} frame {start} is unreadable: {first_line(error)}")
                 break
     return problems

@@ -8,6 +8,7 @@ one-arm task) does not blow up to huge normalized values at inference.
 from __future__ import annotations
 
 import json
+import logging
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -17,6 +18,9 @@ from typing import Any
 import numpy as np
 
 from foam.data.episode import STATE_NAMES, files_fingerprint, read_episode
+from foam.errors import InputFileError, reading
+
+logger = logging.getLogger(__name__)
 
 MIN_STD = 1e-2
 STATS_FORMAT_VERSION = 1
@@ -88,7 +92,13 @@ class NormStats:
 
     @classmethod
     def load(cls, path: str | Path) -> NormStats:
-        return cls.from_dict(json.loads(Path(path).read_text()))
+        """Raises InputFileError naming ``path`` when it is damaged or not a stats file."""
+        with reading(path, "delete it; it is recomputed from the episodes"):
+            return cls.from_dict(json.loads(Path(path).read_text()))
+
+    def is_finite(self) -> bool:
+        return all(np.isfinite(getattr(feature, name)).all() for feature in (self.qpos, self.action)
+                   for name in ("mean", "std", "min", "max"))
 
 
 class _RunningMoments:
@@ -146,8 +156,14 @@ def load_or_compute_stats(
     """Stats for ``files`` from ``cache_dir/stats-<fingerprint>.json``, computed on first use."""
     path = Path(cache_dir) / f"stats-{files_fingerprint(files)}.json"
     if path.exists():
-        stats = NormStats.load(path)
-        if stats.min_std == min_std:
-            return stats, path
+        try:
+            stats = NormStats.load(path)
+        except InputFileError as error:  # a cache: recompute it rather than stop
+            logger.warning("%s: %s; recomputing it", path, error.problem)
+        else:
+            # Non-finite stats were cached before episodes were checked on read: recomputing
+            # names the episode that holds the NaN.
+            if stats.min_std == min_std and stats.is_finite():
+                return stats, path
     stats = compute_stats(files, min_std=min_std)
     return stats, stats.save(path)

@@ -205,12 +205,16 @@ class RecordedGoal(GoalProvider):
     name = "recorded"
 
     def __init__(self, source: str | Path, cache_size: int = 64):
-        from foam.data.episode import episode_files, read_info
+        from foam.data.episode import EPISODE_SUFFIX, episode_files, read_info
+        from foam.errors import InputFileError
 
         self.source = Path(source)
         if self.source.is_dir():
             files = episode_files(self.source)
         elif self.source.is_file():
+            if self.source.suffix != EPISODE_SUFFIX:
+                raise InputFileError(self.source, f"is not an episode file ({EPISODE_SUFFIX})",
+                                     "give --goal-source a recorded episode or a folder of them")
             files = [self.source]
         else:
             raise FileNotFoundError(f"recorded goals: {self.source} is neither an episode file "
@@ -235,25 +239,36 @@ class RecordedGoal(GoalProvider):
         return {"name": self.name, "source": str(self.source)}
 
     def check(self, tasks: Iterable[str]) -> None:
+        """Also reads every goal image the tasks may use: a damaged episode fails here,
+        before any rollout, rather than one rollout in ``count``."""
+        tasks = sorted(set(tasks))
+        self._check_recorded(tasks)
+        for task in tasks:
+            for path in self._files[task]:
+                self._goal(path)
+
+    def _check_recorded(self, tasks: Iterable[str]) -> None:
         missing = sorted(set(tasks) - set(self._files))
         if missing:
             raise ValueError(f"recorded goals: {self.source} has no episode of "
                              f"{', '.join(missing)}")
 
     def path_for(self, task: str, seed: int) -> Path:
-        self.check([task])
+        self._check_recorded([task])
         files = self._files[task]
         return files[seed % len(files)]
 
     def goal_for(self, env, seed: int) -> np.ndarray:
+        return self._goal(self.path_for(env.unwrapped.task.name, seed)).copy()
+
+    def _goal(self, path: Path) -> np.ndarray:
         from foam.data.episode import read_episode
 
-        path = self.path_for(env.unwrapped.task.name, seed)
         goal = self._cache.get_item(path)
         if goal is None:
             goal = read_episode(path, load_images=False).goal_image
             self._cache.put(path, goal)
-        return goal.copy()
+        return goal
 
     def episode_info(self, env, seed: int) -> dict[str, Any]:
         return {"goal_episode": self.path_for(env.unwrapped.task.name, seed).name}

@@ -21,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from foam.errors import CHECKPOINT_FIX, InputFileError, reading
+
 MODEL_NAME = "sentence-transformers/all-MiniLM-L6-v2"
 EMBEDDING_DIM = 384
 _TABLE_KEY = "embeddings"
@@ -122,12 +124,15 @@ class InstructionTable:
 
     @classmethod
     def load(cls, path: str | Path) -> InstructionTable:
+        """Raises InputFileError naming ``path`` when it is damaged or not an instruction table."""
         from safetensors import safe_open
 
-        with safe_open(str(path), framework="numpy") as file:
-            metadata = file.metadata() or {}
-            matrix = file.get_tensor(_TABLE_KEY)
-        texts = json.loads(metadata["instructions"])
-        if len(texts) != len(matrix):
-            raise ValueError(f"{path}: {len(texts)} instructions but {len(matrix)} embeddings")
-        return cls(dict(zip(texts, matrix, strict=True)), model=metadata.get("model", MODEL_NAME))
+        with reading(path, CHECKPOINT_FIX):
+            with safe_open(str(path), framework="numpy") as file:
+                metadata = file.metadata() or {}
+                matrix = file.get_tensor(_TABLE_KEY)
+            texts = json.loads(metadata["instructions"])
+            if len(texts) != len(matrix):
+                raise InputFileError(path, f"{len(texts)} instructions but {len(matrix)} embeddings",
+                                     CHECKPOINT_FIX)
+            return cls(dict(zip(texts, matrix, strict=True)), model=metadata.get("model", MODEL_NAME))

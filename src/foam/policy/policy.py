@@ -31,6 +31,7 @@ import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from foam.errors import CHECKPOINT_FIX, InputFileError, reading
 from foam.policy.config import LANGUAGE_EMBEDDING_DIM, PolicyConfig, PolicyFeatures
 from foam.policy.augment import drop_instructions, random_shift
 from foam.policy.core import PolicyCore
@@ -46,7 +47,7 @@ INSTRUCTION_SCALE_FLOOR = 1e-2
 FORESIGHT_HUBER_DELTA = 1.0
 
 
-class CheckpointMismatchError(ValueError):
+class CheckpointMismatchError(InputFileError):
     """A checkpoint's files disagree with each other (weights vs config, stats vs features)."""
 
 
@@ -113,12 +114,12 @@ class NormalizationStats:
 
     def check_matches(self, features: PolicyFeatures) -> None:
         if self.instruction_mean and len(self.instruction_mean) != LANGUAGE_EMBEDDING_DIM:
-            raise CheckpointMismatchError(
+            raise ValueError(
                 f"normalisation stats have a {len(self.instruction_mean)}-d instruction mean, "
                 f"embeddings are {LANGUAGE_EMBEDDING_DIM}-d")
         sizes = (len(self.qpos_mean), len(self.action_mean))
         if sizes != (features.state_dim, features.action_dim):
-            raise CheckpointMismatchError(
+            raise ValueError(
                 f"normalisation stats are for qpos {sizes[0]} / action {sizes[1]} dimensions, the "
                 f"config has state_dim={features.state_dim} / action_dim={features.action_dim}"
             )
@@ -383,34 +384,73 @@ class FoamPolicy(nn.Module):
     def from_pretrained(
         cls, directory: str | Path, device: str | torch.device = "cpu"
     ) -> FoamPolicy:
-        """Load a folder written by ``save_pretrained``; disagreeing files raise
-        CheckpointMismatchError naming what differs."""
+        """Load a folder written by ``save_pretrained``.
+
+        A damaged file raises InputFileError, files that disagree CheckpointMismatchError,
+        each naming the file and what to do.
+        """
         directory = Path(directory)
-        files = (CONFIG_FILE, WEIGHTS_FILE, STATS_FILE)
-        missing = [name for name in files if not (directory / name).is_file()]
-        if missing:
-            raise FileNotFoundError(
-                f"{directory} is not a policy checkpoint: missing {', '.join(missing)}"
-            )
-        try:
-            config = PolicyConfig.from_json((directory / CONFIG_FILE).read_text())
-        except (ValueError, TypeError) as error:
-            raise CheckpointMismatchError(f"{directory / CONFIG_FILE}: {error}") from error
-        try:
-            stats = NormalizationStats.from_dict(json.loads((directory / STATS_FILE).read_text()))
-            stats.check_matches(config.features)
-        except ValueError as error:
-            raise CheckpointMismatchError(f"{directory / STATS_FILE}: {error}") from error
+        config, stats = read_checkpoint(directory)
         policy = cls(config, stats, load_backbone_weights=False)
-        state = load_file(directory / WEIGHTS_FILE)
-        problems = _state_dict_differences(policy.core.state_dict(), state)
-        if problems:
-            raise CheckpointMismatchError(
-                f"{directory / WEIGHTS_FILE} does not match {CONFIG_FILE} "
-                f"(policy {config.policy!r}): " + "; ".join(problems)
-            )
+        with reading(directory / WEIGHTS_FILE, CHECKPOINT_FIX):
+            state = load_file(directory / WEIGHTS_FILE)
+        _check_weights(directory, config, policy.core.state_dict(), state)
         policy.core.load_state_dict(state)
         return policy.to(device)
+
+
+def read_checkpoint(directory: str | Path) -> tuple[PolicyConfig, NormalizationStats]:
+    """The config and stats of a checkpoint folder, checked against each other.
+
+    Raises FileNotFoundError for a folder that lacks a checkpoint's files, InputFileError for
+    a damaged file and CheckpointMismatchError for stats that do not fit the config.
+    """
+    directory = Path(directory)
+    missing = [name for name in (CONFIG_FILE, WEIGHTS_FILE, STATS_FILE)
+               if not (directory / name).is_file()]
+    if missing:
+        raise FileNotFoundError(f"{directory} is not a policy checkpoint: missing "
+                                f"{', '.join(missing)}; {CHECKPOINT_FIX}")
+    with reading(directory / CONFIG_FILE, CHECKPOINT_FIX, CheckpointMismatchError):
+        config = PolicyConfig.from_json((directory / CONFIG_FILE).read_text())
+    stats_path = directory / STATS_FILE
+    with reading(stats_path, CHECKPOINT_FIX):
+        stats = NormalizationStats.from_dict(json.loads(stats_path.read_text()))
+    try:
+        stats.check_matches(config.features)
+    except ValueError as error:
+        raise CheckpointMismatchError(stats_path, str(error), CHECKPOINT_FIX) from error
+    return config, stats
+
+
+def check_checkpoint(directory: str | Path) -> PolicyConfig:
+    """Everything :meth:`FoamPolicy.from_pretrained` checks, without reading any weight.
+
+    The network is built on the meta device and compared with the safetensors header, which
+    also catches a truncated file; evaluation calls this once before starting its workers.
+    """
+    from safetensors import safe_open
+
+    directory = Path(directory)
+    config, _ = read_checkpoint(directory)
+    with torch.device("meta"):
+        expected = PolicyCore(config, load_backbone_weights=False).state_dict()
+    path = directory / WEIGHTS_FILE
+    with reading(path, CHECKPOINT_FIX), safe_open(str(path), framework="pt") as file:
+        found = {key: torch.empty(file.get_slice(key).get_shape(), device="meta")
+                 for key in file.keys()}
+    _check_weights(directory, config, expected, found)
+    return config
+
+
+def _check_weights(directory: Path, config: PolicyConfig, expected: Mapping[str, torch.Tensor],
+                   found: Mapping[str, torch.Tensor]) -> None:
+    problems = _state_dict_differences(expected, found)
+    if problems:
+        raise CheckpointMismatchError(
+            directory / WEIGHTS_FILE,
+            f"does not match {CONFIG_FILE} (policy {config.policy!r}): " + "; ".join(problems),
+            CHECKPOINT_FIX)
 
 
 def _state_dict_differences(
