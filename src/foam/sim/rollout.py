@@ -29,8 +29,12 @@ class ExpertEpisode:
     reason: str = ""
 
 
-def run_expert_episode(env, seed: int, steps: int | None = None, on_step: Callable | None = None) -> ExpertEpisode:
+def run_expert_episode(env, seed: int, steps: int | None = None, on_step: Callable | None = None,
+                       stop_at_success: bool = False) -> ExpertEpisode:
     """Roll the expert out for the env's full episode (``max_steps``), like the recorder does.
+
+    ``stop_at_success`` ends the rollout once success has held (success and steps to success
+    are the same; tracking errors then cover only the steps run): for fast reliability sweeps.
 
     ``on_step(observation, action, next_observation, info)`` sees every step (the recorder
     hooks in here).
@@ -56,6 +60,8 @@ def run_expert_episode(env, seed: int, steps: int | None = None, on_step: Callab
             break
         if info["success"] and success_step is None:
             success_step = step + 1
+            if stop_at_success:
+                break
     errors = np.array(errors)
     if success_step is None and not reason:
         reason = f"success predicate not held at the end (progress stage {info['progress']} of 4)"
@@ -82,20 +88,20 @@ class ExpertReport:
                 "success_rate": self.success_rate, "mean_steps_to_success": self.mean_steps_to_success}
 
 
-def _episodes_worker(args: tuple[str, list[int], dict]) -> list[ExpertEpisode]:
+def _episodes_worker(args: tuple[str, list[int], dict, bool]) -> list[ExpertEpisode]:
     from foam import make
 
-    task, seeds, env_options = args
+    task, seeds, env_options, stop_at_success = args
     env = make(task, cameras=(), **env_options)
-    return [run_expert_episode(env, seed) for seed in seeds]
+    return [run_expert_episode(env, seed, stop_at_success=stop_at_success) for seed in seeds]
 
 
 def expert_report(task: str, episodes: int, seed: int = 0, workers: int = 1, env_options: dict | None = None,
-                  progress: Callable[[int], None] | None = None) -> ExpertReport:
+                  progress: Callable[[int], None] | None = None, stop_at_success: bool = False) -> ExpertReport:
     """Success rate of the expert on seeds ``seed .. seed + episodes - 1`` (no rendering)."""
     seeds = list(range(seed, seed + episodes))
     batches = [seeds[i:i + 5] for i in range(0, len(seeds), 5)]
-    jobs = [(task, batch, env_options or {}) for batch in batches]
+    jobs = [(task, batch, env_options or {}, stop_at_success) for batch in batches]
     results: list[ExpertEpisode] = []
     if workers <= 1:
         for job in jobs:
