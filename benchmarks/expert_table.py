@@ -38,7 +38,8 @@ def main() -> None:
         steps = f"{report.mean_steps_to_success:.0f}" if report.mean_steps_to_success is not None else "–"
         print(f"| {task.name} | {task.scenario} | {report.successes} | {steps} | {report.rms_tracking_error:.4f} |")
     total = sum(r.successes for _, r in rows)
-    print(f"\n{total} / {len(rows) * args.episodes} episodes succeeded on seeds {args.seed}..{args.seed + args.episodes - 1} "
+    last = args.seed + args.episodes - 1
+    print(f"\n{total} / {len(rows) * args.episodes} episodes succeeded on seeds {args.seed}..{last} "
           f"in {time.perf_counter() - started:.0f} s")
 
 

@@ -122,7 +122,8 @@ def _plan(sim: Sim, task: TaskSpec, options: TransferOptions, scene: SceneConfig
 SCENARIOS = (
     Scenario(name="transfer_blocks", category="dual_arm", grid={"side": ARMS, "colour": SEEN_LAYOUT},
              derived={"receiver": lambda point: other_arm(point["side"])},
-             task_name="transfer_{side}_{colour}_block", instruction="Transfer the {side} {colour} block to the {receiver} arm",
+             task_name="transfer_{side}_{colour}_block",
+             instruction="Transfer the {side} {colour} block to the {receiver} arm",
              arms="both", options=TransferOptions(), build=build_blocks, sample=sample_blocks, success=_success,
              progress=_progress, plan=_plan),
 )
