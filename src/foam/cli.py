@@ -192,6 +192,26 @@ def cmd_eval(args: argparse.Namespace) -> None:
     print(json.dumps(evaluation.results) if args.json else evaluation.summary())
 
 
+def cmd_study_run(args: argparse.Namespace) -> None:
+    from foam.study import run_study
+
+    print(run_study(args.study, args.out, policies=args.policies).summary())
+
+
+def cmd_study_status(args: argparse.Namespace) -> None:
+    from foam.study import format_status, study_status
+
+    status = study_status(args.dir)
+    print(json.dumps(status) if args.json else format_status(status))
+
+
+def cmd_study_report(args: argparse.Namespace) -> None:
+    from foam.study import rebuild_report
+
+    report = rebuild_report(args.dir)
+    print(json.dumps(report.report) if args.json else report.summary())
+
+
 def cmd_demo(args: argparse.Namespace) -> None:
     from foam.demo import run_demo
 
@@ -314,6 +334,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bf16", action="store_true", help="bf16 autocast for the policy")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_eval)
+
+    study = sub.add_parser("study", help="a whole experiment from one TOML file: record, train, evaluate, "
+                                         "report; resumable").add_subparsers(dest="study_command", required=True)
+    p = study.add_parser("run", help="run the study, or finish an interrupted one (finished stages are skipped)")
+    p.add_argument("study", help="the study file, e.g. studies/cpu.toml")
+    p.add_argument("--out", required=True, help="the study folder (data, runs, results, report)")
+    p.add_argument("--policies", nargs="+", default=None, metavar="NAME",
+                   help="train and evaluate only these of the study's policies (default: all)")
+    p.set_defaults(func=cmd_study_run)
+    p = study.add_parser("status", help="what is done, what runs, and an ETA")
+    p.add_argument("dir", help="a study folder")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_study_status)
+    p = study.add_parser("report", help="rebuild report.md/json/png from the study folder alone")
+    p.add_argument("dir", help="a study folder (study.toml and results/<policy>/results.json)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_study_report)
 
     p = sub.add_parser("demo", help="the small end-to-end job that `make demo` runs")
     p.add_argument("--out", default="demo_out", help="folder for everything the demo writes")

@@ -38,7 +38,7 @@ import math
 import multiprocessing
 import os
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
@@ -487,6 +487,7 @@ def evaluate(
     device: str = "cpu",
     threads: int = 1,
     progress: Callable[[dict[str, Any]], None] | None = None,
+    done: Sequence[Mapping[str, Any]] = (),
 ) -> Evaluation:
     """Roll the checkpoint out on ``tasks`` and write results.json, results.md, a plot, videos.
 
@@ -513,6 +514,9 @@ def evaluate(
         device: torch device of the policy.
         threads: torch threads per worker.
         progress: called with each finished episode's record.
+        done: records an interrupted run of this same evaluation finished (as ``progress``
+            got them): those rollouts are not run again, and the results equal an
+            uninterrupted run's, since each rollout depends only on its task, seed and settings.
     """
     from foam import __version__
     from foam.policy.policy import check_checkpoint
@@ -568,9 +572,15 @@ def evaluate(
         bf16=bf16, device=device, threads=threads,
         video_dir=out_dir / VIDEO_FOLDER if videos else None, video_suffix=suffix)
     jobs = _plan_jobs(names, seeds, videos)
+    finished = {(record["task"], record["seed"]): dict(record) for record in done}
+    if finished.keys() - {(job.task, job.seed) for job in jobs}:
+        raise ValueError("done holds episodes this evaluation does not plan: "
+                         f"{sorted(finished.keys() - {(job.task, job.seed) for job in jobs})[:3]}")
+    jobs = [job for job in jobs if (job.task, job.seed) not in finished]
 
     started = time.perf_counter()
-    records = _run_jobs(settings, jobs, min(workers, len(jobs)), progress)
+    records = [*finished.values(), *(_run_jobs(settings, jobs, min(workers, len(jobs)), progress)
+                                     if jobs else [])]
     seconds = time.perf_counter() - started
 
     run_config = {

@@ -1,0 +1,346 @@
+"""The study report, rebuilt from a study folder alone: report.json, report.md, report.png.
+
+Reads ``DIR/study.toml``, each policy's ``DIR/results/<name>/results.json`` (``foam eval``'s
+file) and ``training.json``, and ``DIR/timings.json`` when there. Policies without results
+are listed as not evaluated; everything else is computed from the per-episode records, so the
+committed small files are enough to rebuild it.
+
+Everything but the ``timings`` entry (and the markdown's wall-time section) depends only on
+the results, so an interrupted and resumed study gives the same report as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from foam.errors import InputFileError, reading
+from foam.report import CATEGORIES, SEEN_CATEGORIES, _atomic_write, category_table, validate_results
+from foam.study.config import Study
+from foam.study.paired import TEST_NAME, TEST_WHY, paired_counts, pooled
+
+__all__ = ["REPORT_JSON", "REPORT_MD", "REPORT_PNG", "Report", "build_report", "write_report"]
+
+REPORT_JSON, REPORT_MD, REPORT_PNG = "report.json", "report.md", "report.png"
+STUDY_FILE = "study.toml"
+RESULTS_DIR = "results"
+RESULTS_FILE = "results.json"
+TRAINING_FILE = "training.json"
+TIMINGS_FILE = "timings.json"
+ALPHA = 0.05
+_GROUPS = {"all": CATEGORIES, "seen": SEEN_CATEGORIES, "unseen": ("unseen",)}
+_RESULTS_FIX = "re-run `foam study run` for that policy, or restore the file from where it was committed"
+
+# The paper's claims (Table I and its text), each as (claim, policy A, policy B, group): A
+# beats B on that group. Policies are matched by kind, so a study may label them freely.
+CLAIMS: tuple[tuple[str, str, str, str], ...] = (
+    ("1. multi-modal goals beat instruction-only", "foam", "mt_act", "seen"),
+    ("1. multi-modal goals beat goal-image-only", "foam", "gimg_act", "seen"),
+    ("2. on unseen tasks goal-image policies beat instruction-only", "gimg_act", "mt_act", "unseen"),
+    ("2. on unseen tasks FoAM beats instruction-only", "foam", "mt_act", "unseen"),
+    ("3. foresight augmentation helps", "foam", "foam_no_fa", "seen"),
+    ("4. FoAM beats BAKU", "foam", "baku", "seen"),
+)
+
+
+@dataclass
+class Report:
+    """What ``write_report`` wrote: the report object and its three files."""
+
+    report: dict[str, Any]
+    json: Path
+    markdown: Path
+    plot: Path | None
+
+    def summary(self) -> str:
+        evaluated = [name for name, entry in self.report["policies"].items() if entry["evaluated"]]
+        lines = [f"report of {len(evaluated)} of {len(self.report['policies'])} policies "
+                 f"({', '.join(evaluated) or 'none yet'})"]
+        lines += [f"wrote {path}" for path in (self.json, self.markdown, self.plot) if path]
+        return "\n".join(lines)
+
+
+def _read_json(path: Path) -> Any:
+    with reading(path, _RESULTS_FIX):
+        return json.loads(path.read_text(encoding="utf-8"))
+
+
+def load_results(out: Path, name: str) -> dict[str, Any] | None:
+    """A policy's results.json, None when it has not been evaluated; checked for consistency."""
+    path = out / RESULTS_DIR / name / RESULTS_FILE
+    if not path.is_file():
+        return None
+    results = _read_json(path)
+    problems = validate_results(results)
+    if problems:
+        raise InputFileError(path, f"is not a consistent results file ({problems[0]})", _RESULTS_FIX)
+    return results
+
+
+def _task_table(results: Mapping[str, Any]) -> dict[str, Any]:
+    return {name: {key: entry[key] for key in ("category", "trials", "successes", "success_rate", "ci95")}
+            for name, entry in results["tasks"].items()}
+
+
+def _comparison(first: Mapping[str, Any], second: Mapping[str, Any]) -> dict[str, Any]:
+    """Per-task and pooled paired counts of ``first`` (reference) against ``second``."""
+    tasks = {}
+    for name, entry in first["tasks"].items():
+        if name in second["tasks"]:
+            tasks[name] = {"category": entry["category"],
+                           **paired_counts(entry["episodes"], second["tasks"][name]["episodes"])}
+    groups = {}
+    for group, categories in _GROUPS.items():
+        members = [entry for entry in tasks.values() if entry["category"] in categories]
+        if members:
+            groups[group] = pooled(members)
+    return {"tasks": tasks, "pooled": groups}
+
+
+def _verdict(entry: Mapping[str, Any] | None) -> str:
+    if entry is None or not entry["pairs"]:
+        return "not measured"
+    if entry["p_value"] < ALPHA:
+        return "holds" if entry["difference"] > 0 else "fails: the opposite is significant"
+    return "cannot be told apart at this scale"
+
+
+def build_report(out: str | Path, study: Study, timings: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The report object of study folder ``out`` (see the module docstring)."""
+    out = Path(out)
+    results = {spec.name: load_results(out, spec.name) for spec in study.policies}
+    policies: dict[str, Any] = {}
+    for spec in study.policies:
+        entry: dict[str, Any] = {"policy": spec.policy, "preset": spec.preset, "set": spec.overrides,
+                                 "evaluated": results[spec.name] is not None}
+        if results[spec.name] is not None:
+            r = results[spec.name]
+            entry.update(step=r["config"].get("step"), categories=r["categories"], overall=r["overall"],
+                         tasks=_task_table(r))
+        training = out / RESULTS_DIR / spec.name / TRAINING_FILE
+        entry["training"] = _training_summary(_read_json(training)) if training.is_file() else None
+        policies[spec.name] = entry
+
+    reference = results[study.reference]
+    comparisons = {}
+    if reference is not None:
+        for spec in study.policies:
+            if spec.name != study.reference and results[spec.name] is not None:
+                comparisons[spec.name] = _comparison(reference, results[spec.name])
+
+    by_kind = {spec.policy: spec.name for spec in reversed(study.policies)}  # first of each kind
+    claims = []
+    for claim, first, second, group in CLAIMS:
+        a, b = by_kind.get(first), by_kind.get(second)
+        pooled_entry = None
+        if a and b and results[a] is not None and results[b] is not None:
+            pooled_entry = _comparison(results[a], results[b])["pooled"].get(group)
+        claims.append({"claim": claim, "first": a or first, "second": b or second, "group": group,
+                       "comparison": pooled_entry, "verdict": _verdict(pooled_entry)})
+
+    return {
+        "study": study.to_dict(),
+        "budget": {"steps": study.train.steps, "batch_size": study.train.batch_size,
+                   "samples": study.train.steps * study.train.batch_size},
+        "policies": policies,
+        "not_evaluated": [name for name, r in results.items() if r is None],
+        "paired": {"reference": study.reference, "test": TEST_NAME, "why": TEST_WHY, "alpha": ALPHA,
+                   "baselines": comparisons},
+        "claims": claims,
+        "timings": dict(timings or {}),
+    }
+
+
+def _training_summary(training: Mapping[str, Any]) -> dict[str, Any]:
+    keep = ("steps", "batch_size", "final", "val", "last_tenth_change")
+    return {key: training.get(key) for key in keep}
+
+
+# --- rendering --------------------------------------------------------------------------------
+
+def _pct(value: float | None) -> str:
+    return "—" if value is None else f"{100 * value:.1f}%"
+
+
+def _number(value: float | None) -> str:
+    return "—" if value is None else f"{value:.4f}"
+
+
+def _p(value: float) -> str:
+    return f"{value:.3g}" if value >= 1e-3 else f"{value:.1e}"
+
+
+def report_markdown(report: Mapping[str, Any]) -> str:
+    study, budget = report["study"], report["budget"]
+    data, evaluation = study["data"], study["eval"]
+    ref = report["paired"]["reference"]
+    evaluated = {name: entry for name, entry in report["policies"].items() if entry["evaluated"]}
+    lines = [
+        f"# Study {study['name']}",
+        "",
+        f"Every policy: {budget['steps']} steps × batch {budget['batch_size']} = {budget['samples']} samples, "
+        f"on {data['episodes']} expert episodes per task of {', '.join(data['tasks'])} recorded at "
+        f"{data['size'][0]}×{data['size'][1]}; evaluated on {', '.join(evaluation['tasks'])}, "
+        f"{evaluation['trials']} trials per task from the same initial states (goal {evaluation['goal']}, "
+        f"seed {evaluation['seed']}). The study file is `study.toml` in this folder.",
+        "",
+        "## Table I: success by category",
+        "",
+        "Mean over the tasks of each column, with its 95% Wilson interval.",
+        "",
+    ]
+    lines.append(category_table(evaluated).rstrip() if evaluated else "No policy evaluated yet.")
+    if report["not_evaluated"]:
+        lines += ["", f"Not evaluated yet: {', '.join(report['not_evaluated'])}."]
+
+    tasks: dict[str, str] = {}
+    for entry in evaluated.values():
+        for name, task in entry["tasks"].items():
+            tasks[name] = task["category"]
+    if tasks:
+        order = sorted(tasks, key=lambda t: (CATEGORIES.index(tasks[t]), t))
+        lines += ["", "## Per task", "", "Successes / trials, rate [95% Wilson interval].", "",
+                  "| task | category | " + " | ".join(evaluated) + " |",
+                  "|---|---|" + "---|" * len(evaluated)]
+        for name in order:
+            cells = []
+            for entry in evaluated.values():
+                task = entry["tasks"].get(name)
+                cells.append("—" if task is None else
+                             f"{task['successes']}/{task['trials']} {_pct(task['success_rate'])} "
+                             f"[{100 * task['ci95'][0]:.0f}–{100 * task['ci95'][1]:.0f}]")
+            lines.append(f"| {name} | {tasks[name]} | " + " | ".join(cells) + " |")
+
+    baselines = report["paired"]["baselines"]
+    lines += ["", f"## Paired comparison: {ref} against each baseline", "",
+              f"Test: {report['paired']['test']}. Why: {report['paired']['why']}. "
+              f"Difference = {ref}'s success rate minus the baseline's over the same pairs; "
+              f"'{ref} only' / 'baseline only' are the discordant pairs; p-values are not "
+              "corrected for the number of comparisons.", ""]
+    if not baselines:
+        lines.append(f"Needs {ref} and at least one baseline evaluated.")
+    else:
+        header = (f"| baseline | {{}} | pairs | {ref} | baseline | difference | {ref} only | "
+                  "baseline only | p |")
+        lines += [header.format("group"), "|---|---|---|---|---|---|---|---|---|"]
+        for name, comparison in baselines.items():
+            for group, entry in comparison["pooled"].items():
+                lines.append(_pair_row(name, f"pooled {group}", entry))
+        lines += ["", "Per task:", "", header.format("task"), "|---|---|---|---|---|---|---|---|---|"]
+        for name, comparison in baselines.items():
+            for task, entry in comparison["tasks"].items():
+                lines.append(_pair_row(name, task, entry))
+
+    lines += ["", "## The paper's claims", "",
+              f"Each as a paired comparison on the pooled group; 'holds' needs p < {report['paired']['alpha']} "
+              "in the claimed direction.", "",
+              "| claim | comparison | group | difference | p | verdict |", "|---|---|---|---|---|---|"]
+    for claim in report["claims"]:
+        entry = claim["comparison"]
+        diff = "—" if entry is None else _pct(entry["difference"])
+        p = "—" if entry is None else _p(entry["p_value"])
+        lines.append(f"| {claim['claim']} | {claim['first']} vs {claim['second']} | {claim['group']} | "
+                     f"{diff} | {p} | {claim['verdict']} |")
+
+    trained = {name: e["training"] for name, e in report["policies"].items() if e["training"]}
+    if trained:
+        lines += ["", "## Training", "",
+                  "Loss change over the last tenth of the logged steps (against the tenth before): "
+                  "near 0 means the curve has flattened.", "",
+                  "| policy | steps × batch | final loss | last val loss | change over the last tenth |",
+                  "|---|---|---|---|---|"]
+        for name, t in trained.items():
+            final, val, change = t["final"] or {}, t["val"] or {}, t.get("last_tenth_change")
+            cells = [f"{t['steps']} × {t['batch_size']}", _number(final.get("loss")),
+                     _number(val.get("val_loss")), "—" if change is None else f"{100 * change:+.1f}%"]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+
+    timings = report.get("timings") or {}
+    if timings:
+        lines += ["", "## Wall time", "", _timings_text(timings)]
+    return "\n".join(lines) + "\n"
+
+
+def _pair_row(baseline: str, where: str, entry: Mapping[str, Any]) -> str:
+    n = entry["pairs"]
+    return (f"| {baseline} | {where} | {n} | {entry['reference_successes']}/{n} | "
+            f"{entry['baseline_successes']}/{n} | {_pct(entry['difference'])} | {entry['reference_only']} | "
+            f"{entry['baseline_only']} | {_p(entry['p_value'])} |")
+
+
+def _minutes(seconds: float) -> str:
+    return f"{seconds / 60:.1f} min"
+
+
+def _timings_text(timings: Mapping[str, Any]) -> str:
+    parts = []
+    if "record" in timings:
+        parts.append(f"record {_minutes(timings['record'])}")
+    for stage in ("train", "eval"):
+        for name, seconds in timings.get(stage, {}).items():
+            parts.append(f"{stage} {name} {_minutes(seconds)}")
+    machine = timings.get("machine")
+    text = "Summed over every run of the study (resumed runs add up): " + ", ".join(parts) + "."
+    if machine:
+        text += f" Machine: {machine}."
+    return text
+
+
+def plot_policies(report: Mapping[str, Any], path: Path) -> Path | None:
+    """Grouped bars: one group per category (and seen avg), one bar per policy, Wilson whiskers."""
+    evaluated = {name: e for name, e in report["policies"].items() if e["evaluated"]}
+    if not evaluated:
+        return None
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    columns = []
+    for category in SEEN_CATEGORIES:
+        if any(category in e["categories"] for e in evaluated.values()):
+            columns.append((category, lambda e, c=category: e["categories"].get(c)))
+    if any("seen" in e["overall"] for e in evaluated.values()):
+        columns.append(("seen avg", lambda e: e["overall"].get("seen")))
+    if any("unseen" in e["categories"] for e in evaluated.values()):
+        columns.append(("unseen", lambda e: e["categories"].get("unseen")))
+
+    width = 0.8 / len(evaluated)
+    figure = Figure(figsize=(1.6 * len(columns) + 2.5, 3.8), layout="constrained")
+    FigureCanvasAgg(figure)
+    axes = figure.subplots()
+    for index, (name, entry) in enumerate(evaluated.items()):
+        xs, rates, low, high = [], [], [], []
+        for column, (_, pick) in enumerate(columns):
+            summary = pick(entry)
+            if summary is None:
+                continue
+            rate = 100 * summary["success_rate"]
+            xs.append(column - 0.4 + width * (index + 0.5))
+            rates.append(rate)
+            low.append(rate - 100 * summary["ci95"][0])
+            high.append(100 * summary["ci95"][1] - rate)
+        axes.bar(xs, rates, width * 0.95, yerr=[low, high], capsize=2, label=name)
+    axes.set_xticks(range(len(columns)), [label for label, _ in columns])
+    axes.set_ylim(0, 105)
+    axes.set_ylabel("success rate (%)")
+    axes.set_title(f"{report['study']['name']}: success per category, 95% Wilson CI")
+    axes.legend(fontsize=8, ncols=min(len(evaluated), 5), loc="upper right")
+    _atomic_write(path, lambda tmp: figure.savefig(tmp, format="png", dpi=120))
+    return path
+
+
+def write_report(out: str | Path, study: Study, timings: Mapping[str, Any] | None = None) -> Report:
+    """Build the report of ``out`` and write report.json, report.md and report.png atomically."""
+    out = Path(out)
+    report = build_report(out, study, timings)
+    text = json.dumps(report, indent=2, allow_nan=False) + "\n"
+    json_path, md_path = out / REPORT_JSON, out / REPORT_MD
+    markdown = report_markdown(report)
+    _atomic_write(json_path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
+    _atomic_write(md_path, lambda tmp: tmp.write_text(markdown, encoding="utf-8"))
+    plot = plot_policies(report, out / REPORT_PNG)
+    if plot is None:
+        (out / REPORT_PNG).unlink(missing_ok=True)  # a stale plot must not outlive its data
+    return Report(report, json_path, md_path, plot)

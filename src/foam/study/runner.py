@@ -1,0 +1,561 @@
+"""Run a study (record -> train -> evaluate -> report), resumably; report its status.
+
+The study folder ``DIR``::
+
+    DIR/study.toml                 the study file, copied at the first run; later runs must agree
+    DIR/data/                      the recorded episodes (``foam record``)
+    DIR/runs/<policy>/             each policy's training folder (``foam train --out``)
+    DIR/results/<policy>/          its evaluation (``foam eval --out``: results.json, .md, .png,
+                                   videos/) and training.json (the training log, summarised)
+    DIR/results/<policy>/episodes.partial.jsonl
+                                   finished rollouts of an evaluation that was interrupted
+    DIR/timings.json               wall time of each stage, summed over runs; the machine
+    DIR/run.json                   what the latest run is doing (read by ``foam study status``)
+    DIR/report.json, report.md, report.png
+
+Stages. Recording is skipped for episode files already there (each is renamed into place only
+when whole). Then each policy in turn is trained and evaluated, so a run that is cut off
+keeps every policy it finished. Training stops at the study's step count and resumes from
+``checkpoints/last`` with the trainer's exact resume. Evaluation writes each finished rollout
+to ``episodes.partial.jsonl`` as it comes; a rerun hands those to ``evaluate(done=...)``,
+which runs only the others, so the merged results.json equals an uninterrupted run's (every
+rollout depends only on its task, seed and settings). The report is rebuilt at the end of
+every run. A kill at any point (even SIGKILL) loses at most the work since the last
+checkpoint or rollout.
+
+One run at a time per folder: ``DIR/.lock`` is held with ``flock`` while a run works (the
+kernel releases it when the process dies, so a killed run never blocks the next).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+import platform
+import shutil
+import sys
+import time
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from foam.errors import reading
+from foam.study.config import RUN_CONTROL, Study, load_study
+from foam.study.report import (
+    RESULTS_DIR,
+    RESULTS_FILE,
+    STUDY_FILE,
+    TIMINGS_FILE,
+    TRAINING_FILE,
+    Report,
+    write_report,
+)
+
+__all__ = ["StudyError", "StudyRun", "format_status", "rebuild_report", "run_study", "study_status"]
+
+DATA_DIR, RUNS_DIR = "data", "runs"
+PARTIAL_FILE = "episodes.partial.jsonl"
+RUN_STATE_FILE = "run.json"
+LOCK_FILE = ".lock"
+# train_log.jsonl fields that measure the machine, not the training: kept out of training.json
+# so a resumed study reports the same as an uninterrupted one (timings.json has the times).
+_TIMING_FIELDS = ("samples_per_s", "data_time_fraction", "step_time_s")
+
+
+class StudyError(ValueError):
+    """A study folder that cannot be run as asked: one line naming the problem and the fix."""
+
+
+@dataclass
+class StudyRun:
+    """What one ``run_study`` call did."""
+
+    out: Path
+    report: Report | None = None  # None until the run reaches the report
+    done: list[str] = field(default_factory=list)  # stages that ran to completion in this call
+    skipped: list[str] = field(default_factory=list)  # stages found complete
+    seconds: float = 0.0
+
+    def summary(self) -> str:
+        lines = [f"study in {self.out}: "
+                 f"{len(self.done)} stage(s) run, {len(self.skipped)} already complete, "
+                 f"{self.seconds / 60:.1f} min"]
+        if self.report is not None:
+            lines.append(self.report.summary())
+        return "\n".join(lines)
+
+
+def _say(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+# --- small files ------------------------------------------------------------------------------
+
+def _write_json(path: Path, obj: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    temp.write_text(json.dumps(obj, indent=2) + "\n", encoding="utf-8")
+    os.replace(temp, path)
+
+
+def _read_json(path: Path, fix: str) -> Any:
+    with reading(path, fix):
+        return json.loads(path.read_text(encoding="utf-8"))
+
+
+def _jsonl(path: Path) -> list[dict[str, Any]]:
+    """The whole lines of a JSON-lines file; a line torn by a kill is dropped."""
+    if not path.is_file():
+        return []
+    records = []
+    for line in path.read_text(encoding="utf-8", errors="replace").splitlines(keepends=True):
+        if not line.endswith("\n"):
+            break  # the writer was killed mid-line
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(record, dict):
+            records.append(record)
+    return records
+
+
+def _machine() -> str:
+    model = platform.processor() or platform.machine()
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    return f"{model}, {os.cpu_count()} logical CPUs, {platform.system()} {platform.release()}"
+
+
+class _Timings:
+    """timings.json: seconds per stage, summed over runs (an interrupted run's part counts)."""
+
+    def __init__(self, out: Path):
+        self.path = out / TIMINGS_FILE
+        self.data: dict[str, Any] = {}
+        if self.path.is_file():
+            with contextlib.suppress(OSError, ValueError):
+                self.data = json.loads(self.path.read_text())
+        self.data.setdefault("train", {})
+        self.data.setdefault("eval", {})
+
+    @contextlib.contextmanager
+    def stage(self, stage: str, name: str | None = None) -> Iterator[None]:
+        started = time.perf_counter()
+        try:
+            yield
+        finally:
+            seconds = time.perf_counter() - started
+            if name is None:
+                self.data[stage] = self.data.get(stage, 0.0) + seconds
+            else:
+                self.data[stage][name] = self.data[stage].get(name, 0.0) + seconds
+            self.data["machine"] = _machine()
+            _write_json(self.path, self.data)
+
+
+@contextlib.contextmanager
+def _lock(out: Path) -> Iterator[None]:
+    handle = (out / LOCK_FILE).open("a+")
+    try:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            state = _run_state(out)
+            raise StudyError(f"{out} is in use by another `foam study run` (pid {state.get('pid', '?')}); "
+                             "wait for it (`foam study status DIR`) or stop it first") from None
+        yield
+    finally:
+        handle.close()  # releases the lock
+
+
+def _lock_held(out: Path) -> bool:
+    path = out / LOCK_FILE
+    if not path.exists():
+        return False
+    with path.open("a+") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        fcntl.flock(handle, fcntl.LOCK_UN)
+        return False
+
+
+def _run_state(out: Path) -> dict[str, Any]:
+    path = out / RUN_STATE_FILE
+    with contextlib.suppress(OSError, ValueError):
+        return dict(json.loads(path.read_text()))
+    return {}
+
+
+# --- the folder's study file --------------------------------------------------------------------
+
+def _adopt_study(study_path: Path, study: Study, out: Path) -> None:
+    """Copy the study file into ``out``, or check it agrees with the one a first run copied."""
+    copy = out / STUDY_FILE
+    text = study_path.read_text(encoding="utf-8")
+    if copy.exists():
+        if copy.resolve() == study_path.resolve():
+            return
+        earlier = load_study(copy)
+        differences = study.differences(earlier)
+        if differences:
+            raise StudyError(f"{out} was started from another study ({'; '.join(differences)}); "
+                             f"run the study in {copy} again, or choose another --out")
+        if copy.read_text(encoding="utf-8") == text:
+            return
+    temp = copy.with_name(f".{copy.name}.tmp")
+    temp.write_text(text, encoding="utf-8")
+    os.replace(temp, copy)
+
+
+def _select(study: Study, policies: Sequence[str] | None) -> list[str]:
+    if not policies:
+        return study.names
+    unknown = [name for name in policies if name not in study.names]
+    if unknown:
+        raise StudyError(f"--policies {' '.join(unknown)}: not in the study; "
+                         f"its policies are {', '.join(study.names)}")
+    return [name for name in study.names if name in policies]  # the study's order
+
+
+# --- stages -------------------------------------------------------------------------------------
+
+def _trained_step(run_dir: Path) -> int | None:
+    """The step of ``run_dir/checkpoints/last``, None when there is none."""
+    last = run_dir / "checkpoints" / "last"
+    if last.is_symlink() or last.is_dir():
+        name = Path(os.readlink(last)).name if last.is_symlink() else last.resolve().name
+    elif last.is_file():
+        name = last.read_text().strip()
+    else:
+        return None
+    return int(name) if name.isdigit() else None
+
+
+def _record_stage(study: Study, out: Path, timings: _Timings, run: StudyRun) -> None:
+    from foam.data.record import episode_path
+    from foam.sim.registry import select_tasks
+
+    data = study.data
+    tasks = [spec.name for spec in select_tasks(list(data.tasks))]
+    total = len(tasks) * data.episodes
+    there = sum(episode_path(out / DATA_DIR, task, index).exists()
+                for task in tasks for index in range(data.episodes))
+    if there == total:
+        _say(f"[record] done: {total} episodes in {out / DATA_DIR}")
+        run.skipped.append("record")
+        return
+    from foam.data.record import record
+
+    _say(f"[record] {total - there} of {total} episodes ({data.episodes} per task of {len(tasks)} tasks "
+         f"at {data.size[0]}x{data.size[1]}) into {out / DATA_DIR}")
+    with timings.stage("record"):
+        summary = record(tasks, data.episodes, out / DATA_DIR, seed=data.seed, image_size=data.size,
+                         cameras=data.cameras, workers=study.workers, max_attempts=data.max_attempts)
+    _say(f"[record] wrote {summary.written} episodes in {summary.seconds:.0f} s")
+    run.done.append("record")
+
+
+def _train_stage(study: Study, name: str, out: Path, timings: _Timings, run: StudyRun,
+                 instruction_table: Any) -> None:
+    spec, budget = study.policy(name), study.train
+    run_dir = out / RUNS_DIR / name
+    step = _trained_step(run_dir)
+    summary_path = out / RESULTS_DIR / name / TRAINING_FILE
+    if step is not None and step > budget.steps:
+        raise StudyError(f"{run_dir} is at step {step}, past the study's {budget.steps} steps; "
+                         "delete it to retrain, or raise train.steps in a new study folder")
+    if step == budget.steps:
+        _say(f"[train {name}] done: step {step} in {run_dir}")
+        run.skipped.append(f"train {name}")
+    else:
+        from foam.train import TrainConfig, train
+
+        if step is None and run_dir.exists():
+            shutil.rmtree(run_dir)  # killed before its first checkpoint: nothing to resume
+        _say(f"[train {name}] {spec.policy} ({spec.preset}) {budget.steps} steps x batch {budget.batch_size}"
+             + (f", resuming at step {step}" if step else "") + f" into {run_dir}")
+        config = TrainConfig(
+            policy=spec.policy, data=str(out / DATA_DIR), out=str(run_dir), preset=spec.preset,
+            steps=budget.steps, batch_size=budget.batch_size, log_every=budget.log_every,
+            save_every=budget.save_every, eval_every=budget.eval_every, seed=budget.seed,
+            val_fraction=budget.val_fraction, num_workers=budget.num_workers,
+            mixed_precision=budget.mixed_precision, resume=step is not None, keep_last=budget.keep_last,
+            policy_overrides=spec.overrides)
+        with timings.stage("train", name):
+            train(config, instruction_table=instruction_table)
+        run.done.append(f"train {name}")
+    if step != budget.steps or not summary_path.is_file():
+        _write_json(summary_path, training_summary(run_dir, budget.steps, budget.batch_size))
+
+
+def training_summary(run_dir: Path, steps: int, batch_size: int) -> dict[str, Any]:
+    """training.json: the log without its timing fields, the last terms, and how flat the end is.
+
+    ``last_tenth_change`` is the mean loss over the last tenth of the logged steps relative to
+    the tenth before it (-0.01: still falling 1% per tenth of the run).
+    """
+    log = [{k: v for k, v in r.items() if k not in _TIMING_FIELDS} for r in _jsonl(run_dir / "train_log.jsonl")]
+    log = [r for r in log if r.get("step", steps + 1) <= steps]
+    final = {k: v for k, v in log[-1].items() if k not in ("step", "epoch") and not k.startswith("val_")} if log else {}
+    with_val = [r for r in log if "val_loss" in r]
+    val = {k: v for k, v in with_val[-1].items() if k.startswith("val_")} if with_val else {}
+    tenth = len(log) // 10
+    change = None
+    if tenth >= 1:
+        last = sum(r["loss"] for r in log[-tenth:]) / tenth
+        before = sum(r["loss"] for r in log[-2 * tenth:-tenth]) / tenth
+        change = (last - before) / before if before else None
+    return {"steps": steps, "batch_size": batch_size, "final": final, "val": val,
+            "last_tenth_change": change, "log": log}
+
+
+def _eval_fingerprint(study: Study, checkpoint: Path) -> dict[str, Any]:
+    settings = {k: v for k, v in study.to_dict()["eval"].items() if k not in RUN_CONTROL}
+    return {"checkpoint": str(checkpoint), **settings}
+
+
+def _results_match(path: Path, checkpoint: Path, tasks: list[str], study: Study) -> bool:
+    try:
+        config = json.loads(path.read_text())["config"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+    e = study.eval
+    return (config.get("checkpoint") == str(checkpoint) and config.get("tasks") == tasks
+            and config.get("trials") == e.trials and config.get("seed") == e.seed
+            and config.get("max_steps") == e.max_steps)
+
+
+def _eval_stage(study: Study, name: str, out: Path, timings: _Timings, run: StudyRun) -> None:
+    from foam.evaluate import resolve_checkpoint
+    from foam.sim.registry import select_tasks
+
+    e = study.eval
+    checkpoint = resolve_checkpoint(out / RUNS_DIR / name)
+    tasks = [spec.name for spec in select_tasks(list(e.tasks))]
+    res_dir = out / RESULTS_DIR / name
+    if _results_match(res_dir / RESULTS_FILE, checkpoint, tasks, study):
+        _say(f"[eval {name}] done: {res_dir / RESULTS_FILE}")
+        run.skipped.append(f"eval {name}")
+        return
+    from tqdm import tqdm
+
+    from foam.evaluate import evaluate
+
+    partial = res_dir / PARTIAL_FILE
+    header = _eval_fingerprint(study, checkpoint)
+    lines = _jsonl(partial)
+    done = [line["record"] for line in lines[1:] if "record" in line]
+    if lines and lines[0].get("header") != header:
+        _say(f"[eval {name}] {partial} is from other settings: starting the evaluation over")
+        done = []
+    # Rewritten whole, so a line torn by a kill never runs into the next record.
+    res_dir.mkdir(parents=True, exist_ok=True)
+    temp = partial.with_name(f".{partial.name}.tmp")
+    temp.write_text("".join(json.dumps(line) + "\n" for line in
+                            [{"header": header}, *({"record": r} for r in done)]), encoding="utf-8")
+    os.replace(temp, partial)
+    total = len(tasks) * e.trials
+    _say(f"[eval {name}] {total - len(done)} of {total} rollouts ({e.trials} per task of {len(tasks)} tasks) "
+         f"into {res_dir}")
+    with timings.stage("eval", name), partial.open("a", encoding="utf-8") as log, \
+            tqdm(total=total, initial=len(done), desc=f"eval {name}", unit="ep", file=sys.stderr,
+                 disable=None) as bar:
+        def keep(record: Mapping[str, Any]) -> None:
+            log.write(json.dumps({"record": record, "t": time.time()}) + "\n")
+            log.flush()
+            os.fsync(log.fileno())
+            bar.update(1)
+
+        evaluate(checkpoint, tasks, e.trials, res_dir, goal=e.goal, goal_source=e.goal_source,
+                 agg_range=e.agg_range, agg_lambda=e.agg_lambda, query_every=e.query_every, seed=e.seed,
+                 workers=study.workers, videos=e.videos, max_steps=e.max_steps, render_size=e.render_size,
+                 progress=keep, done=done)
+    partial.unlink()
+    run.done.append(f"eval {name}")
+
+
+# --- entry points ---------------------------------------------------------------------------------
+
+def run_study(study_path: str | Path, out: str | Path, policies: Sequence[str] | None = None, *,
+              instruction_table: Any = None) -> StudyRun:
+    """Run (or finish) the study of ``study_path`` in folder ``out``; see the module docstring.
+
+    ``policies`` limits training and evaluation to those names (recording and the report
+    always cover the study); ``instruction_table`` is handed to ``train`` (tests pass a
+    fixed one instead of MiniLM's embeddings).
+    """
+    started = time.perf_counter()
+    study_path = Path(study_path)
+    study = load_study(study_path)
+    names = _select(study, policies)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    run = StudyRun(out=out)
+    with _lock(out):
+        _adopt_study(study_path, study, out)
+        timings = _Timings(out)
+        state = {"pid": os.getpid(), "started": time.time(), "policies": names, "finished": False}
+
+        def stage(label: str) -> None:
+            _write_json(out / RUN_STATE_FILE, {**state, "stage": label, "stage_started": time.time()})
+
+        stage("record")
+        _record_stage(study, out, timings, run)
+        for name in names:
+            stage(f"train {name}")
+            _train_stage(study, name, out, timings, run, instruction_table)
+            stage(f"eval {name}")
+            _eval_stage(study, name, out, timings, run)
+        stage("report")
+        run.report = write_report(out, study, dict(timings.data))
+        state["finished"] = True
+        stage("finished")
+    run.seconds = time.perf_counter() - started
+    return run
+
+
+def _study_in(out: Path) -> Study:
+    if not (out / STUDY_FILE).is_file():
+        raise StudyError(f"{out} is not a study folder (it has no {STUDY_FILE}); "
+                         "give the folder a `foam study run ... --out DIR` wrote")
+    return load_study(out / STUDY_FILE)
+
+
+def rebuild_report(out: str | Path) -> Report:
+    """Rebuild report.json/md/png from the study folder alone (its study.toml and results)."""
+    out = Path(out)
+    study = _study_in(out)
+    timings = {}
+    if (out / TIMINGS_FILE).is_file():
+        timings = _read_json(out / TIMINGS_FILE, "delete it (it only holds wall times) and rebuild")
+    return write_report(out, study, timings)
+
+
+def _rate_from_stamps(stamps: list[float]) -> float | None:
+    """Seconds per item from the times items finished, None with fewer than two."""
+    stamps = sorted(stamps)
+    return (stamps[-1] - stamps[0]) / (len(stamps) - 1) if len(stamps) >= 2 else None
+
+
+def study_status(out: str | Path) -> dict[str, Any]:
+    """What is done, what runs, and an ETA, from the folder's files alone (no torch)."""
+    from foam.data.record import episode_path
+    from foam.sim.registry import select_tasks
+
+    out = Path(out)
+    study = _study_in(out)
+    running = _lock_held(out)
+    state = _run_state(out)
+    timings = _Timings(out).data if (out / TIMINGS_FILE).is_file() else {"train": {}, "eval": {}}
+    if running:
+        overall = "running"
+    elif state.get("finished"):
+        overall = "finished"
+    elif state:
+        overall = "interrupted"
+    else:
+        overall = "not started"
+    current = state.get("stage") if running else None
+
+    stages: list[dict[str, Any]] = []
+    files = [episode_path(out / DATA_DIR, t.name, i) for t in select_tasks(list(study.data.tasks))
+             for i in range(study.data.episodes)]
+    there = [f for f in files if f.exists()]
+    per_file = _rate_from_stamps([f.stat().st_mtime for f in there][-20:])
+    stages.append({"stage": "record", "done": len(there), "total": len(files), "unit": "episodes",
+                   "eta_s": 0.0 if len(there) == len(files) else
+                   (None if per_file is None else per_file * (len(files) - len(there)))})
+
+    eval_tasks = select_tasks(list(study.eval.tasks))
+    rollouts = len(eval_tasks) * study.eval.trials
+    step_times, rollout_times = {}, {}
+    progress = {}
+    for spec in study.policies:
+        run_dir = out / RUNS_DIR / spec.name
+        log = _jsonl(run_dir / "train_log.jsonl")
+        step = _trained_step(run_dir) or 0
+        logged = max([r.get("step", 0) for r in log], default=0)
+        times = [r["step_time_s"] for r in log[-5:] if "step_time_s" in r]
+        if times:
+            step_times[spec.name] = sum(times) / len(times)
+        res = out / RESULTS_DIR / spec.name
+        if (res / RESULTS_FILE).is_file() and not (res / PARTIAL_FILE).exists():
+            evaluated, stamps = rollouts, []
+            seconds = timings.get("eval", {}).get(spec.name)
+            if seconds:
+                rollout_times[spec.name] = seconds / rollouts
+        else:
+            lines = [line for line in _jsonl(res / PARTIAL_FILE) if "record" in line]
+            evaluated, stamps = len(lines), [line["t"] for line in lines if "t" in line]
+            rate = _rate_from_stamps(stamps)
+            if rate is not None:
+                rollout_times[spec.name] = rate
+        progress[spec.name] = (step, logged, evaluated)
+
+    def mean(values: Mapping[str, float]) -> float | None:
+        return sum(values.values()) / len(values) if values else None
+
+    steps = study.train.steps
+    for spec in study.policies:
+        step, logged, evaluated = progress[spec.name]
+        per_step = step_times.get(spec.name, mean(step_times))
+        shown = max(step, logged) if current == f"train {spec.name}" else step
+        stages.append({"stage": f"train {spec.name}", "done": shown, "total": steps, "unit": "steps",
+                       "eta_s": 0.0 if step >= steps else (None if per_step is None else per_step * (steps - shown))})
+        per_rollout = rollout_times.get(spec.name, mean(rollout_times))
+        stages.append({"stage": f"eval {spec.name}", "done": evaluated, "total": rollouts, "unit": "rollouts",
+                       "eta_s": 0.0 if evaluated >= rollouts else
+                       (None if per_rollout is None else per_rollout * (rollouts - evaluated))})
+    for entry in stages:
+        entry["state"] = ("done" if entry["done"] >= entry["total"] else
+                          "running" if entry["stage"] == current else
+                          "interrupted" if entry["done"] else "waiting")
+    left = [s for s in stages if s["state"] != "done"]
+    known = [s["eta_s"] for s in left if s["eta_s"] is not None]
+    report = out / "report.json"
+    return {
+        "dir": str(out), "study": study.name, "state": overall, "pid": state.get("pid") if running else None,
+        "stage": current, "stages": stages,
+        "report": str(report) if report.is_file() else None,
+        "eta_s": sum(known) if len(known) == len(left) else None,
+        "eta_known_s": sum(known), "stages_without_estimate": [s["stage"] for s in left if s["eta_s"] is None],
+        "timings": timings,
+    }
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def format_status(status: Mapping[str, Any]) -> str:
+    """The lines ``foam study status`` prints."""
+    head = f"study {status['study']} in {status['dir']}: {status['state']}"
+    if status["pid"]:
+        head += f" (pid {status['pid']}, {status['stage']})"
+    lines = [head]
+    width = max(len(s["stage"]) for s in status["stages"])
+    for s in status["stages"]:
+        eta = "" if s["state"] == "done" else (
+            ", ETA unknown" if s["eta_s"] is None else f", ~{_duration(s['eta_s'])} left")
+        lines.append(f"  {s['stage']:<{width}}  {s['done']:>5}/{s['total']:<5} {s['unit']:<8}  {s['state']}{eta}")
+    lines.append(f"  report: {status['report'] or 'not written yet'}")
+    if not status["stages_without_estimate"]:
+        lines.append("ETA: done" if status["eta_s"] == 0 else f"ETA: {_duration(status['eta_s'])} for what is left")
+    else:
+        lines.append(f"ETA: at least {_duration(status['eta_known_s'])}; no estimate yet for "
+                     f"{', '.join(status['stages_without_estimate'])} (one finished step or rollout gives one)")
+    return "\n".join(lines)
+
