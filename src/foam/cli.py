@@ -174,7 +174,8 @@ def cmd_train(args: argparse.Namespace) -> None:
                          log_every=args.log_every, save_every=args.save_every,
                          eval_every=args.eval_every, seed=args.seed, val_fraction=args.val_fraction,
                          num_workers=args.num_workers, mixed_precision=args.mixed_precision, resume=args.resume,
-                         wandb=args.wandb, cpu=args.cpu, policy_overrides=parse_overrides(args.set))
+                         wandb=args.wandb, cpu=args.cpu, keep_last=args.keep_last,
+                         policy_overrides=parse_overrides(args.set))
     result = train(config)
     if result.process_index == 0:  # one report per DDP run
         print(json.dumps(result.to_dict()) if args.json else result.summary())
@@ -301,6 +302,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "and no clipping)")
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--save-every", type=int, default=1000)
+    p.add_argument("--keep-last", type=int, default=None, metavar="N",
+                   help="keep only the newest N step checkpoints (default: all); `last` is the newest")
     p.add_argument("--eval-every", type=int, default=500, help="steps between validation losses (0: last step only)")
     p.add_argument("--val-fraction", type=float, default=0.1, help="share of each task's episodes held out")
     p.add_argument("--seed", type=int, default=0)

@@ -84,7 +84,7 @@ SCHEDULES = ("constant", "cosine")
 # Fields that steer a run without changing what it computes: they may differ on resume.
 RUN_CONTROL_FIELDS = frozenset(
     {"data", "out", "steps", "resume", "log_every", "save_every", "eval_every", "val_batches",
-     "num_workers", "wandb", "cpu", "step_in_backward"}
+     "num_workers", "wandb", "cpu", "step_in_backward", "keep_last"}
 )
 
 
@@ -134,6 +134,7 @@ class TrainConfig:
         resume: continue the run in ``out`` from ``checkpoints/last``.
         wandb: also log to Weights & Biases (needs ``pip install wandb``).
         cpu: train on the CPU even where a GPU is visible.
+        keep_last: keep only the newest this many step checkpoints (None = all of them).
         policy_overrides: PolicyConfig fields to change from the preset, e.g.
             ``{"d_model": 64, "features": {"chunk_size": 20}}``; shapes the data fixes
             (state and action sizes) come from the episodes.
@@ -163,6 +164,7 @@ class TrainConfig:
     resume: bool = False
     wandb: bool = False
     cpu: bool = False
+    keep_last: int | None = None
     policy_overrides: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self):
@@ -187,6 +189,8 @@ class TrainConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or value < minimum:
                 raise ValueError(f"{name}={value!r} is invalid: need an integer >= {minimum}")
+        if self.keep_last is not None and (not isinstance(self.keep_last, int) or self.keep_last < 1):
+            raise ValueError(f"keep_last={self.keep_last!r} is invalid: need an integer >= 1 (or None)")
         for name in ("lr", "backbone_lr", "grad_clip_norm"):
             value = getattr(self, name)
             if value is not None and not value > 0:
@@ -724,6 +728,10 @@ class _Run:
         if accelerator.is_main_process:
             _replace_dir(temp, final)
             _point_last(self.checkpoints, name)
+            if self.config.keep_last is not None:  # after `last` moved: it never points at a deleted one
+                for old in sorted((p for p in self.checkpoints.iterdir() if p.name.isdigit()),
+                                  key=lambda p: int(p.name))[:-self.config.keep_last]:
+                    shutil.rmtree(old)
         accelerator.wait_for_everyone()
         return final
 

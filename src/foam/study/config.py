@@ -154,7 +154,7 @@ class _Table:
         self.used: set[str] = set()
 
     def fail(self, key: str, problem: str, fix: str):
-        where = f"{self.prefix}.{key}" if key else self.prefix
+        where = ".".join(part for part in (self.prefix, key) if part)
         raise InputFileError(self.path, f"{where} {problem}", fix)
 
     def get(self, key: str, default: Any = dataclasses.MISSING) -> Any:
@@ -162,6 +162,9 @@ class _Table:
         if key in self.values:
             return self.values[key]
         if default is dataclasses.MISSING:
+            typo = difflib.get_close_matches(key, list(self.values), n=1)
+            if typo:  # "stepz = 4" is a typo of the key, better named than a missing "steps"
+                self.fail(typo[0], "is not a known key", f"did you mean {key}?")
             self.fail(key, "is missing", f"add {key} = ... under [{self.prefix}]")
         return default
 
@@ -282,10 +285,10 @@ def _check_tasks(table: _Table, key: str, selectors: tuple[str, ...]) -> tuple[s
 def parse_study(path: str | Path, document: Mapping[str, Any]) -> Study:
     """A :class:`Study` from a parsed TOML document; errors name ``path`` and the key."""
     path = Path(path)
-    root = _Table(path, "study file", document)
+    root = _Table(path, "", document)
     sections = {name: _Table(path, name, root.get(name, {}))
                 for name in ("study", "data", "train", "eval")}
-    policies_raw = root.get("policies", dataclasses.MISSING)
+    policies_raw = root.get("policies", {})
     root.finish()
 
     meta = sections["study"]

@@ -1,0 +1,357 @@
+"""foam study: the smoke study end to end, a run killed mid-train and mid-eval (SIGKILL) and
+rerun gives the same report, the exact McNemar test, study-file errors, --keep-last."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from foam import cli
+from foam.policy import language
+from foam.study import load_study, rebuild_report, run_study, study_status
+from foam.study.paired import mcnemar_exact, paired_counts, pooled
+
+torch.set_num_threads(1)
+
+REPO = Path(__file__).resolve().parents[1]
+SMOKE = REPO / "studies" / "smoke.toml"
+POLICIES = ("foam", "mt_act")
+
+# Stands in for MiniLM (seconds to load, in every process): a fixed unit vector per string.
+# The subprocess below defines the same class from this source, so both embed alike.
+ENCODER_SOURCE = '''
+class FakeEncoder:
+    def encode(self, texts, **options):
+        import hashlib
+        import numpy as np
+        rows = []
+        for text in texts:
+            seed = int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "little")
+            vector = np.random.default_rng(seed).normal(size=384).astype(np.float32)
+            rows.append(vector / np.linalg.norm(vector))
+        return np.stack(rows)
+'''
+exec(ENCODER_SOURCE)  # defines FakeEncoder here too
+
+# Runs `foam study run` in a fresh process and SIGKILLs it at a chosen point: the Nth
+# optimizer step of training or the Nth rollout of evaluation. No finally block, flush or
+# atexit runs, as when the machine cuts a run off.
+KILLER = ENCODER_SOURCE + textwrap.dedent('''
+    import os, signal, sys
+    import torch
+    torch.set_num_threads(1)
+    import foam.policy.language as language
+    language._load_model = FakeEncoder
+    where, count = sys.argv[1], int(sys.argv[2])
+    if where == "train":
+        import foam.train as module
+        owner, name = module._Run, "_step"
+    else:
+        import foam.evaluate as module
+        owner, name = module._Roller, "run"
+    original, calls = getattr(owner, name), [0]
+    def killing(self, *args):
+        calls[0] += 1
+        if calls[0] == count:
+            os.kill(os.getpid(), signal.SIGKILL)
+        return original(self, *args)
+    setattr(owner, name, killing)
+    from foam.cli import main
+    sys.exit(main(sys.argv[3:]))
+''')
+
+
+@pytest.fixture(scope="module")
+def fake_language():
+    saved = dict(language._memory_cache)  # real embeddings other tests cached in this process
+    language._memory_cache.clear()
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(language, "_load_model", FakeEncoder)
+        yield
+    language._memory_cache.clear()
+    language._memory_cache.update(saved)
+
+
+@pytest.fixture(scope="module")
+def smoke(fake_language, tmp_path_factory) -> Path:
+    """The committed smoke study, run once without interruption through the CLI."""
+    out = tmp_path_factory.mktemp("smoke") / "study"
+    assert cli.main(["study", "run", str(SMOKE), "--out", str(out)]) == 0
+    return out
+
+
+def _report(out: Path) -> tuple[dict, str]:
+    """report.json and report.md without their wall times (the one part that may differ)."""
+    report = json.loads((out / "report.json").read_text())
+    report.pop("timings")
+    markdown = (out / "report.md").read_text().split("## Wall time")[0].rstrip()
+    return report, markdown
+
+
+def _results(out: Path, policy: str) -> dict:
+    results = json.loads((out / "results" / policy / "results.json").read_text())
+    results["config"].pop("checkpoint")  # the path of this folder's checkpoint
+    return results
+
+
+def _weights(out: Path, policy: str) -> bytes:
+    return (out / "runs" / policy / "checkpoints" / "last" / "model.safetensors").read_bytes()
+
+
+# --- the smoke study end to end ---------------------------------------------------------------
+
+def test_smoke_study_writes_the_report_with_tables_pairs_and_plot(smoke):
+    report, markdown = _report(smoke)
+    assert report["not_evaluated"] == []
+    for policy in POLICIES:
+        entry = report["policies"][policy]
+        assert entry["evaluated"] and entry["step"] == 4
+        assert entry["tasks"]["open_top_drawer"]["trials"] == 2
+        assert entry["categories"]["cabinet"]["tasks"] == 1
+        assert entry["training"]["steps"] == 4 and "loss" in entry["training"]["final"]
+    comparison = report["paired"]["baselines"]["mt_act"]
+    pair = comparison["tasks"]["open_top_drawer"]
+    assert pair["pairs"] == 2 and pair["unpaired"] == 0
+    assert pair["both"] + pair["reference_only"] + pair["baseline_only"] + pair["neither"] == 2
+    assert pair["p_value"] == mcnemar_exact(pair["reference_only"], pair["baseline_only"])
+    assert comparison["pooled"]["seen"]["pairs"] == 2 and "unseen" not in comparison["pooled"]
+    assert "McNemar" in report["paired"]["test"]
+    claims = {(c["first"], c["second"], c["group"]): c["verdict"] for c in report["claims"]}
+    assert claims[("foam", "mt_act", "unseen")] == "not measured"  # no unseen task in the smoke
+    assert claims[("foam", "baku", "seen")] == "not measured"  # no BAKU either
+    assert claims[("foam", "mt_act", "seen")] != "not measured"
+    # Table I header and one row per policy, the per-task and paired tables.
+    assert "| policy | dual_arm | block | cabinet | locker | others | seen avg | unseen |" in markdown
+    assert "\n| foam | — | — | " in markdown and "\n| mt_act | — | — | " in markdown
+    assert "| open_top_drawer | cabinet |" in markdown and "| mt_act | pooled seen | 2 |" in markdown
+    assert "## Wall time" in (smoke / "report.md").read_text()
+    assert (smoke / "report.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    timings = json.loads((smoke / "timings.json").read_text())
+    assert set(timings["train"]) == set(timings["eval"]) == set(POLICIES) and timings["record"] > 0
+
+
+def test_study_keeps_only_the_last_checkpoint_and_no_partial_files(smoke):
+    for policy in POLICIES:
+        folder = smoke / "runs" / policy / "checkpoints"
+        assert sorted(p.name for p in folder.iterdir() if not p.name.startswith(".")) == ["000004", "last"]
+        assert not (smoke / "results" / policy / "episodes.partial.jsonl").exists()
+
+
+def test_rerunning_a_finished_study_redoes_nothing(smoke):
+    before = {p: _weights(smoke, p) for p in POLICIES}
+    run = run_study(SMOKE, smoke)
+    assert run.done == []
+    assert run.skipped == ["record", "train foam", "eval foam", "train mt_act", "eval mt_act"]
+    assert {p: _weights(smoke, p) for p in POLICIES} == before
+
+
+def test_status_of_a_finished_study(smoke, capsys):
+    status = study_status(smoke)
+    assert status["state"] == "finished" and status["eta_s"] == 0
+    assert [s["stage"] for s in status["stages"]] == [
+        "record", "train foam", "eval foam", "train mt_act", "eval mt_act"]
+    assert all(s["state"] == "done" and s["done"] == s["total"] for s in status["stages"])
+    assert cli.main(["study", "status", str(smoke), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["state"] == "finished"
+
+
+def test_report_rebuilds_from_the_small_committed_files_alone(smoke, tmp_path):
+    copy = tmp_path / "committed"
+    shutil.copy(smoke / "study.toml", tmp_path / "study.toml")
+    (copy / "results").mkdir(parents=True)
+    shutil.copy(smoke / "study.toml", copy / "study.toml")
+    for policy in POLICIES:
+        (copy / "results" / policy).mkdir()
+        for name in ("results.json", "training.json"):
+            shutil.copy(smoke / "results" / policy / name, copy / "results" / policy / name)
+    assert cli.main(["study", "report", str(copy)]) == 0
+    assert _report(copy) == _report(smoke)
+    # Without one policy's results the table says so instead of failing.
+    shutil.rmtree(copy / "results" / "mt_act")
+    report = rebuild_report(copy).report
+    assert report["not_evaluated"] == ["mt_act"] and report["paired"]["baselines"] == {}
+
+
+def test_evaluate_with_every_rollout_done_runs_none_and_writes_the_same_results(smoke, tmp_path):
+    from foam.evaluate import evaluate
+
+    results = json.loads((smoke / "results" / "foam" / "results.json").read_text())
+    done = [{"task": task, **episode} for task, entry in results["tasks"].items()
+            for episode in entry["episodes"]]
+    again = evaluate(smoke / "runs" / "foam", ["open_top_drawer"], 2, tmp_path, max_steps=20, videos=0,
+                     done=done, progress=lambda record: pytest.fail("ran a rollout that was done"))
+    assert again.results == results
+    with pytest.raises(ValueError, match="does not plan"):
+        evaluate(smoke / "runs" / "foam", ["open_top_drawer"], 1, tmp_path / "x", max_steps=20, videos=0,
+                 done=done)
+
+
+# --- killed and rerun ---------------------------------------------------------------------------
+
+def _killed_run(out: Path, where: str, count: int) -> None:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "MUJOCO_GL": "egl",
+           "HF_HUB_OFFLINE": "1"}
+    completed = subprocess.run(
+        [sys.executable, "-c", KILLER, where, str(count), "study", "run", str(SMOKE), "--out", str(out)],
+        env=env, capture_output=True, text=True, timeout=1800)
+    assert completed.returncode == -signal.SIGKILL, completed.stderr[-3000:]
+
+
+def test_killed_mid_train_and_mid_eval_then_rerun_gives_the_same_report(smoke, tmp_path):
+    out = tmp_path / "study"
+    # The same recorded episodes (recording's own resume is tested in test_record).
+    shutil.copytree(smoke / "data", out / "data", ignore=shutil.ignore_patterns(".*"))
+
+    _killed_run(out, "train", 3)  # in foam's third step, after its step-2 checkpoint
+    checkpoints = out / "runs" / "foam" / "checkpoints"
+    assert (checkpoints / "last").resolve().name == "000002"
+    assert not (out / "results").exists()
+    status = study_status(out)
+    assert status["state"] == "interrupted"
+    assert {s["stage"]: s["done"] for s in status["stages"]}["train foam"] == 2
+
+    _killed_run(out, "eval", 2)  # resumes foam at step 2, then dies in its second rollout
+    partial = out / "results" / "foam" / "episodes.partial.jsonl"
+    lines = [json.loads(line) for line in partial.read_text().splitlines()]
+    assert "header" in lines[0] and len(lines) == 2  # one finished rollout kept
+    assert not (out / "results" / "foam" / "results.json").exists()
+    assert {s["stage"]: s["state"] for s in study_status(out)["stages"]}["eval foam"] == "interrupted"
+
+    run = run_study(SMOKE, out)
+    assert run.skipped == ["record", "train foam"] and "eval foam" in run.done
+    assert _report(out) == _report(smoke)
+    for policy in POLICIES:
+        assert _results(out, policy) == _results(smoke, policy)
+        assert _weights(out, policy) == _weights(smoke, policy)  # exact resume, to the bit
+    assert not partial.exists()
+
+
+def test_a_torn_last_line_of_the_partial_file_is_dropped(tmp_path):
+    from foam.study.runner import _jsonl
+
+    path = tmp_path / "p.jsonl"
+    path.write_text('{"header": {}}\n{"record": {"seed": 1}}\n{"record": {"se')
+    assert _jsonl(path) == [{"header": {}}, {"record": {"seed": 1}}]
+
+
+# --- paired statistics --------------------------------------------------------------------------
+
+@pytest.mark.parametrize(("b", "c", "p"), [
+    (0, 0, 1.0), (5, 5, 1.0), (0, 5, 0.0625), (1, 9, 0.021484375), (3, 12, 0.03515625),
+    (0, 10, 2 / 1024), (4, 6, 0.75390625), (12, 3, 0.03515625),
+])
+def test_mcnemar_exact_known_values(b, c, p):
+    assert mcnemar_exact(b, c) == pytest.approx(p, abs=0, rel=1e-12)
+
+
+def test_mcnemar_exact_agrees_with_scipys_binomial_test():
+    stats = pytest.importorskip("scipy.stats")
+    for b in range(13):
+        for c in range(13):
+            if b + c:
+                assert mcnemar_exact(b, c) == pytest.approx(stats.binomtest(b, b + c, 0.5).pvalue, rel=1e-9)
+    with pytest.raises(ValueError, match="count"):
+        mcnemar_exact(-1, 2)
+
+
+def test_pairs_are_matched_by_seed_and_pooled_over_tasks():
+    first = [{"seed": s, "success": s % 2 == 0} for s in range(10)]  # 0, 2, 4, 6, 8 succeed
+    second = [{"seed": s, "success": s < 3} for s in range(1, 12)]  # 1, 2 succeed; 10, 11 unpaired
+    entry = paired_counts(first, second)
+    assert entry["pairs"] == 9 and entry["unpaired"] == 3  # seed 0 on one side, 10 and 11 on the other
+    assert (entry["both"], entry["reference_only"], entry["baseline_only"]) == (1, 3, 1)
+    assert entry["difference"] == pytest.approx((4 - 2) / 9)
+    assert entry["p_value"] == mcnemar_exact(3, 1)
+    total = pooled([entry, entry])
+    assert (total["pairs"], total["reference_only"], total["baseline_only"]) == (18, 6, 2)
+    assert total["p_value"] == mcnemar_exact(6, 2) and total["tasks"] == 2
+
+
+# --- the study file -----------------------------------------------------------------------------
+
+BAD_STUDIES = [
+    ("steps = 4", "steps = 0", "train.steps = 0 is invalid; set it to an integer >= 1"),
+    ("steps = 4", "stepz = 4", "train.stepz is not a known key; did you mean steps?"),
+    ("d_model = 32", "d_modle = 32", "train.set.d_modle is not a PolicyConfig field; did you mean d_model?"),
+    ('"features.image_size" = [32, 40]', '"features.image_size" = [16, 40]', "gives an invalid policy config"),
+    ('tasks = ["open_top_drawer"]', 'tasks = ["open_top_drawr"]', "data.tasks names an unknown task"),
+    ("[policies.mt_act]", "[policies.fooam]", "policies.fooam.policy is missing"),
+    ('reference = "foam"', 'reference = "baku"', "study.reference = 'baku' is not one of the policies"),
+    ("trials = 2", "trials = ", "is not valid TOML"),
+    ("[eval]", "[evaluation]", "evaluation is not a known key; known keys: data, eval, policies, study, train"),
+]
+
+
+@pytest.mark.parametrize(("old", "new", "message"), BAD_STUDIES)
+def test_a_bad_study_file_is_one_line_naming_the_file_key_and_fix(tmp_path, capsys, old, new, message):
+    bad = tmp_path / "bad.toml"
+    assert old in SMOKE.read_text()
+    bad.write_text(SMOKE.read_text().replace(old, new))
+    out = tmp_path / "out"
+    assert cli.main(["study", "run", str(bad), "--out", str(out)]) == 2
+    error = capsys.readouterr().err.strip()
+    assert error.startswith(f"foam study: error: {bad}: ") and "\n" not in error
+    assert message in error
+    assert not out.exists()  # checked before anything is written
+
+
+def test_unknown_policies_and_another_study_in_the_same_folder_are_refused(smoke, tmp_path, capsys):
+    assert cli.main(["study", "run", str(SMOKE), "--out", str(tmp_path / "o"), "--policies", "bakuu"]) == 2
+    assert "--policies bakuu: not in the study; its policies are foam, mt_act" in capsys.readouterr().err
+    changed = tmp_path / "changed.toml"
+    changed.write_text(SMOKE.read_text().replace("steps = 4", "steps = 5"))
+    before = (smoke / "study.toml").read_text()
+    assert cli.main(["study", "run", str(changed), "--out", str(smoke)]) == 2
+    error = capsys.readouterr().err
+    assert "was started from another study (train.steps = 4 (now 5))" in error and error.count("\n") == 1
+    assert (smoke / "study.toml").read_text() == before
+
+
+def test_committed_studies_load_with_the_documented_scale():
+    cpu = load_study(REPO / "studies" / "cpu.toml")
+    assert cpu.names == ["foam", "foam_no_fa", "gimg_act", "mt_act", "baku"]
+    assert cpu.train.preset == "cpu_precise" and cpu.data.size == (240, 320) and cpu.data.episodes == 24
+    assert 3000 <= cpu.train.steps <= 6000 and cpu.train.batch_size == 16 and cpu.eval.trials >= 20
+    assert all(p.overrides["features"]["image_size"] == [96, 144] for p in cpu.policies)
+    paper = load_study(REPO / "studies" / "paper.toml")
+    assert paper.data.size == (480, 640) and paper.data.episodes == 50 and paper.eval.trials == 50
+    assert paper.train.preset == "paper" and all(p.preset == "paper" for p in paper.policies)
+
+
+# --- foam train --keep-last ---------------------------------------------------------------------
+
+def test_keep_last_keeps_the_newest_checkpoints_and_still_resumes(fake_language, tmp_path):
+    from foam.data.episode import write_episode
+    from foam.data.synthetic import synthetic_episode
+    from foam.train import TrainConfig, train
+
+    data = tmp_path / "data"
+    rng = np.random.default_rng(0)
+    for index in range(2):
+        write_episode(data / f"open_top_drawer_ep{index:05d}.hdf5", synthetic_episode(
+            rng, length=12, image_size=(32, 40), task="open_top_drawer", instruction="open", seed=index))
+    overrides = load_study(SMOKE).policy("foam").overrides
+    options = dict(policy="foam", data=data, out=tmp_path / "run", preset="cpu", steps=3, batch_size=2,
+                   save_every=1, eval_every=0, val_fraction=0.0, num_workers=0, keep_last=2,
+                   policy_overrides=overrides)
+    train(TrainConfig(**options))
+    checkpoints = tmp_path / "run" / "checkpoints"
+    assert sorted(p.name for p in checkpoints.iterdir()) == ["000002", "000003", "last"]
+    train(TrainConfig(**{**options, "steps": 4, "resume": True}))
+    assert sorted(p.name for p in checkpoints.iterdir()) == ["000003", "000004", "last"]
+    assert (checkpoints / "last").resolve().name == "000004"
+    with pytest.raises(ValueError, match="keep_last=0 is invalid"):
+        TrainConfig(**{**options, "keep_last": 0})
+    args = cli.build_parser().parse_args(["train", "--policy", "foam", "--data", "d", "--out", "o",
+                                          "--keep-last", "3"])
+    assert args.keep_last == 3
