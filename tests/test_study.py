@@ -18,7 +18,7 @@ import torch
 
 from foam import cli
 from foam.policy import language
-from foam.study import load_study, rebuild_report, run_study, study_status
+from foam.study import StudyError, format_status, load_study, rebuild_report, run_study, study_status
 from foam.study.paired import mcnemar_exact, paired_counts, pooled
 
 torch.set_num_threads(1)
@@ -218,7 +218,12 @@ def test_killed_mid_train_and_mid_eval_then_rerun_gives_the_same_report(smoke, t
     assert not (out / "results").exists()
     status = study_status(out)
     assert status["state"] == "interrupted"
-    assert {s["stage"]: s["done"] for s in status["stages"]}["train foam"] == 2
+    stages = {s["stage"]: s for s in status["stages"]}
+    assert stages["train foam"]["done"] == 2 and stages["train foam"]["state"] == "interrupted"
+    # Logged step times estimate foam's rest and mt_act's training; no rollout has run yet.
+    assert stages["train foam"]["eta_s"] > 0 and stages["train mt_act"]["eta_s"] > 0
+    assert status["eta_s"] is None and "eval foam" in status["stages_without_estimate"]
+    assert "ETA: at least" in format_status(status)
 
     _killed_run(out, "eval", 2)  # resumes foam at step 2, then dies in its second rollout
     partial = out / "results" / "foam" / "episodes.partial.jsonl"
@@ -234,6 +239,16 @@ def test_killed_mid_train_and_mid_eval_then_rerun_gives_the_same_report(smoke, t
         assert _results(out, policy) == _results(smoke, policy)
         assert _weights(out, policy) == _weights(smoke, policy)  # exact resume, to the bit
     assert not partial.exists()
+
+
+def test_one_run_per_folder_and_status_says_it_runs(smoke):
+    from foam.study.runner import _lock
+
+    with _lock(smoke):  # as a run in another process holds it
+        assert study_status(smoke)["state"] == "running"
+        with pytest.raises(StudyError, match="in use by another `foam study run`"):
+            run_study(SMOKE, smoke)
+    assert study_status(smoke)["state"] == "finished"
 
 
 def test_a_torn_last_line_of_the_partial_file_is_dropped(tmp_path):

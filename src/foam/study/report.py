@@ -326,7 +326,8 @@ def plot_policies(report: Mapping[str, Any], path: Path) -> Path | None:
     axes.set_ylim(0, 105)
     axes.set_ylabel("success rate (%)")
     axes.set_title(f"{report['study']['name']}: success per category, 95% Wilson CI")
-    axes.legend(fontsize=8, ncols=min(len(evaluated), 5), loc="upper right")
+    # Below the axes: inside, it would cover the whiskers of rates near 100%.
+    axes.legend(fontsize=8, ncols=min(len(evaluated), 5), loc="upper center", bbox_to_anchor=(0.5, -0.1))
     _atomic_write(path, lambda tmp: figure.savefig(tmp, format="png", dpi=120))
     return path
 
