@@ -343,6 +343,7 @@ def _eval_stage(study: Study, name: str, out: Path, timings: _Timings, run: Stud
     tasks = [spec.name for spec in select_tasks(list(e.tasks))]
     res_dir = out / RESULTS_DIR / name
     if _results_match(res_dir / RESULTS_FILE, checkpoint, tasks, study):
+        (res_dir / PARTIAL_FILE).unlink(missing_ok=True)  # a kill between results.json and its removal
         _say(f"[eval {name}] done: {res_dir / RESULTS_FILE}")
         run.skipped.append(f"eval {name}")
         return
