@@ -161,8 +161,8 @@ def place(position: np.ndarray, yaw: float, grasp_height: float, clearance: floa
 
 
 def present(position: np.ndarray, yaw: float, grasp_height: float, timing: Timing = Timing()) -> list[Waypoint]:
-    """Bring a held object's centre to ``position`` in the air and keep it there (a handover's
-    giver side): tcp down at ``yaw``, so the object's faces across the tool x axis stay free."""
+    """Bring a held object's centre to ``position`` in the air (a handover's giver side; a hold
+    from ``wait_for`` keeps it there): tcp down at ``yaw``, the faces across the tool x axis free."""
     return [Waypoint(position + np.array([0.0, 0.0, grasp_height]), down_rotation(yaw), CLOSED, timing.transport,
                      "present")]
 

@@ -69,7 +69,7 @@ def build_blocks(spec: mujoco.MjSpec, options: PickBlocksOptions, scene: SceneCo
 
 
 def sample_blocks(sim: Sim, task: TaskSpec, options: PickBlocksOptions, scene: SceneConfig,
-            rng: np.random.Generator) -> None:
+                  rng: np.random.Generator) -> None:
     z = scene.surface_height + options.block.half
     for side in ARMS:
         sign = 1.0 if side == "left" else -1.0
