@@ -305,3 +305,25 @@ def test_the_error_names_file_problem_and_fix_and_survives_pickling():
     assert str(clone) == str(error) and clone.path == error.path
     assert isinstance(error, ValueError) and "\n" not in str(error)
     assert os.fspath(clone.path) == "/x/model.safetensors"
+
+
+def test_data_view_names_a_truncated_episode(tmp_path, capsys):
+    (episode,) = _write_episodes(tmp_path / "data", 1, length=4)
+    _truncate(episode)
+    out = tmp_path / "view"
+    assert main(["data", "view", str(episode), "--out", str(out)]) == 2
+    line = _error_line(capsys)
+    assert str(episode) in line and "truncated" in line and "re-record it" in line
+    assert not out.exists() or not list(out.iterdir())
+
+
+def test_a_message_over_several_lines_is_printed_as_one(monkeypatch, capsys):
+    import foam.data.episode
+
+    def check_dir(directory, deep=False):
+        raise ValueError("invalid results:\n  tasks.x: missing\n  tasks.y: missing")
+
+    monkeypatch.setattr(foam.data.episode, "check_dir", check_dir)
+    assert main(["data", "check", "anywhere"]) == 2
+    assert _error_line(capsys) == ("foam data: error: invalid results: tasks.x: missing; "
+                                   "tasks.y: missing")

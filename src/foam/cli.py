@@ -364,7 +364,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _one_line(error: BaseException) -> str:
     # Some messages list several problems on their own lines; the contract is one line.
-    return "; ".join(line.strip() for line in str(error).splitlines() if line.strip())
+    text = ""
+    for line in (line.strip() for line in str(error).splitlines()):
+        if line:
+            text += (" " if not text or text.endswith(":") else "; ") + line
+    return text.strip()
 
 
 def main(argv: list[str] | None = None) -> int:
