@@ -82,7 +82,7 @@ def recorded_image_size(checkpoint: Path) -> tuple[int, int] | None:
 
     Rendering at it and resizing as the dataset did shows the policy the frames it trained on.
     """
-    from foam.train import DATASET_FILE
+    from foam.train_io import DATASET_FILE
 
     path = checkpoint / DATASET_FILE
     if not path.is_file():

@@ -18,7 +18,8 @@ The output folder (interfaces.md, "Training output folder")::
     DIR/checkpoints/last           link to the newest <step> (a file naming it where links fail)
 
 Nothing is pickled. A checkpoint is written into a temporary folder and renamed, so a crash
-never leaves one that looks whole, and ``last`` moves only once its target is complete.
+never leaves one that looks whole, and ``last`` moves only once its target is complete. The
+files' names, readers and writers live in ``foam.train_io``; this module is the loop.
 
 Exact resume. ``steps`` is the run's total; ``resume=True`` continues from ``last``. Everything
 that decides the rest of the run is restored: weights, AdamW moments, scheduler, the data
@@ -30,13 +31,11 @@ forked, fixed-seed RNG, so evaluating more or less often never changes training.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import logging
 import math
 import os
-import random
 import shutil
 import time
 from collections.abc import Iterator, Mapping
@@ -46,13 +45,13 @@ from typing import Any
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 from torch.utils.data import DataLoader, Sampler, default_collate
 
 from foam.data.dataset import EpisodeDataset, ResumableSampler, default_cache_dir, split_episodes
 from foam.data.episode import DatasetInfo, describe_episodes, episode_files, read_info
 from foam.data.stats import load_or_compute_stats
-from foam.errors import RESUME_FIX, InputFileError, reading
+from foam.errors import InputFileError
 from foam.policy.config import POLICIES, PRESETS, PolicyConfig, PolicyFeatures, from_mapping
 from foam.policy.language import InstructionTable
 from foam.policy.policy import (
@@ -63,22 +62,34 @@ from foam.policy.policy import (
     NormalizationStats,
 )
 from foam.runtime import keep_freed_memory
+from foam.train_io import (  # read_log and the file names are part of foam.train's API too
+    CHECKPOINTS_DIR,
+    DATASET_FILE,
+    INSTRUCTIONS_FILE,
+    LAST,
+    LOSS_PLOT,
+    SCHEDULER_FILE,
+    STATE_FILE,
+    TENSORBOARD_DIR,
+    TRAIN_CONFIG_FILE,
+    TRAIN_LOG,
+    TRAINING_STATE_DIR,
+    RunLog,
+    last_checkpoint,
+    load_optimizer,
+    plot_losses,
+    point_last,
+    read_log,
+    reading_state,
+    replace_dir,
+    rng_state,
+    save_optimizer,
+    set_rng_state,
+    step_name,
+)
 
 logger = logging.getLogger(__name__)
 
-TRAIN_LOG = "train_log.jsonl"
-TENSORBOARD_DIR = "tb"
-LOSS_PLOT = "loss.png"
-CHECKPOINTS_DIR = "checkpoints"
-LAST = "last"
-INSTRUCTIONS_FILE = "instructions.safetensors"
-TRAIN_CONFIG_FILE = "train_config.json"
-DATASET_FILE = "dataset.json"  # DatasetInfo: evaluation renders at the recorded image size
-TRAINING_STATE_DIR = "training_state"
-STATE_FILE = "state.json"
-OPTIMIZER_TENSORS = "optimizer.safetensors"
-OPTIMIZER_FILE = "optimizer.json"
-SCHEDULER_FILE = "scheduler.json"
 MIXED_PRECISIONS = ("no", "bf16")
 SCHEDULES = ("constant", "cosine")
 # Fields that steer a run without changing what it computes: they may differ on resume.
@@ -429,7 +440,7 @@ class _Run:
         if self.resume_from is not None:
             _check_same_run(config, self.resume_from)
         self.instruction_table = instruction_table
-        self.log: _RunLog | None = None
+        self.log: RunLog | None = None
 
     # Set-up ---------------------------------------------------------------------------------
 
@@ -454,9 +465,9 @@ class _Run:
         self.split = {"train": [p.name for p in train_files], "val": [p.name for p in val_files]}
 
         if self.resume_from is not None:
-            with _reading_state(self.resume_from / INSTRUCTIONS_FILE):
+            with reading_state(self.resume_from / INSTRUCTIONS_FILE):
                 self.instruction_table = InstructionTable.load(self.resume_from / INSTRUCTIONS_FILE)
-            with _reading_state(self.resume_from / STATS_FILE):
+            with reading_state(self.resume_from / STATS_FILE):
                 stats_data = json.loads((self.resume_from / STATS_FILE).read_text())
                 NormalizationStats.from_dict(stats_data)
         elif self.instruction_table is None:
@@ -511,7 +522,7 @@ class _Run:
 
     def _load_state(self, checkpoint: Path) -> None:
         state_dir = checkpoint / TRAINING_STATE_DIR
-        with _reading_state(state_dir / STATE_FILE):
+        with reading_state(state_dir / STATE_FILE):
             state = json.loads((state_dir / STATE_FILE).read_text())
             sampler = {key: int(state["sampler"][key])
                        for key in ("seed", "num_samples", "epoch", "position")}
@@ -530,16 +541,16 @@ class _Run:
             )
         # Nothing is written before this returns (the run log opens after), so a damaged file
         # stops the resume with the run folder as it was.
-        with _reading_state(checkpoint / WEIGHTS_FILE):
+        with reading_state(checkpoint / WEIGHTS_FILE):
             self.policy.core.load_state_dict(load_file(checkpoint / WEIGHTS_FILE))
-        _load_optimizer(self.optimizer, state_dir, self.device)
-        with _reading_state(state_dir / SCHEDULER_FILE):
+        load_optimizer(self.optimizer, state_dir, self.device)
+        with reading_state(state_dir / SCHEDULER_FILE):
             self.scheduler.load_state_dict(json.loads((state_dir / SCHEDULER_FILE).read_text()))
         self.stream.load_state_dict(state["sampler"])
         self.start_step = state["step"]
         rank_file = state_dir / f"rng_state_{self.accelerator.process_index}.json"
-        with _reading_state(rank_file):
-            _set_rng_state(json.loads(rank_file.read_text()), self.device)
+        with reading_state(rank_file):
+            set_rng_state(json.loads(rank_file.read_text()), self.device)
 
     # The loop -------------------------------------------------------------------------------
 
@@ -552,7 +563,7 @@ class _Run:
         self._load_data()
         self._build_model()
         if accelerator.is_main_process:
-            self.log = _RunLog(self.out, config, self.start_step)
+            self.log = RunLog(self.out, config, self.start_step)
 
         window, totals = _Window(), _Window()
         last_train: dict[str, float] = {}
@@ -697,7 +708,7 @@ class _Run:
 
     def _save(self, step: int) -> Path:
         accelerator = self.accelerator
-        name = _step_name(step)
+        name = step_name(step)
         final = self.checkpoints / name
         temp = self.checkpoints / f".{name}.tmp"
         state_dir = temp / TRAINING_STATE_DIR
@@ -706,7 +717,7 @@ class _Run:
             state_dir.mkdir(parents=True)
         accelerator.wait_for_everyone()
         rank_file = state_dir / f"rng_state_{accelerator.process_index}.json"
-        rank_file.write_text(json.dumps(_rng_state(self.device)))
+        rank_file.write_text(json.dumps(rng_state(self.device)))
         if accelerator.is_main_process:
             self.policy.save_pretrained(temp)
             self.instruction_table.save(temp / INSTRUCTIONS_FILE)
@@ -714,7 +725,7 @@ class _Run:
             (temp / TRAIN_CONFIG_FILE).write_text(config_text + "\n")
             dataset_text = json.dumps(dataclasses.asdict(self.dataset_info), indent=2)
             (temp / DATASET_FILE).write_text(dataset_text + "\n")
-            _save_optimizer(self.optimizer, state_dir)
+            save_optimizer(self.optimizer, state_dir)
             (state_dir / SCHEDULER_FILE).write_text(json.dumps(self.scheduler.state_dict()) + "\n")
             consumed = (step - self.start_step) * self.samples_per_step
             state = {
@@ -726,8 +737,8 @@ class _Run:
             (state_dir / STATE_FILE).write_text(json.dumps(state, indent=2) + "\n")
         accelerator.wait_for_everyone()
         if accelerator.is_main_process:
-            _replace_dir(temp, final)
-            _point_last(self.checkpoints, name)
+            replace_dir(temp, final)
+            point_last(self.checkpoints, name)
             if self.config.keep_last is not None:  # after `last` moved: it never points at a deleted one
                 for old in sorted((p for p in self.checkpoints.iterdir() if p.name.isdigit()),
                                   key=lambda p: int(p.name))[:-self.config.keep_last]:
@@ -800,7 +811,7 @@ def _progress_bar(config: TrainConfig, start_step: int, is_main: bool):
 def _check_out_dir(out: Path, resume: bool) -> Path | None:
     """The checkpoint to resume from (None for a fresh run); refuses to overwrite a run."""
     has_run = (out / TRAIN_LOG).exists() or (out / CHECKPOINTS_DIR).exists()
-    last = _last_checkpoint(out)
+    last = last_checkpoint(out)
     if not resume:
         if has_run and last is None:
             raise FileExistsError(
@@ -825,18 +836,8 @@ def _check_out_dir(out: Path, resume: bool) -> Path | None:
     return last
 
 
-def _last_checkpoint(out: Path) -> Path | None:
-    last = out / CHECKPOINTS_DIR / LAST
-    if last.is_dir():  # the link
-        return last.resolve()
-    if last.is_file():  # where links were refused
-        with _reading_state(last):
-            return out / CHECKPOINTS_DIR / last.read_text().strip()
-    return None
-
-
 def _check_same_run(config: TrainConfig, checkpoint: Path) -> None:
-    with _reading_state(checkpoint / TRAIN_CONFIG_FILE):
+    with reading_state(checkpoint / TRAIN_CONFIG_FILE):
         saved = TrainConfig.from_dict(json.loads((checkpoint / TRAIN_CONFIG_FILE).read_text()))
     differences = [
         f"{f.name}={getattr(saved, f.name)!r} (now {getattr(config, f.name)!r})"
@@ -851,7 +852,7 @@ def _check_same_run(config: TrainConfig, checkpoint: Path) -> None:
 
 
 def _check_same_policy(policy_config: PolicyConfig, checkpoint: Path) -> None:
-    with _reading_state(checkpoint / CONFIG_FILE):
+    with reading_state(checkpoint / CONFIG_FILE):
         saved = dict(json.loads((checkpoint / CONFIG_FILE).read_text()))
     now = policy_config.to_dict()
     differences = [f"{k}={saved.get(k)!r} (now {now.get(k)!r})"
@@ -861,208 +862,3 @@ def _check_same_policy(policy_config: PolicyConfig, checkpoint: Path) -> None:
             f"cannot resume {checkpoint.parent.parent}: its policy config differs: "
             f"{', '.join(differences)}; resume with the same settings or choose another --out"
         )
-
-
-# --------------------------------------------------------------------------------------------
-# Checkpoint files
-
-
-@contextlib.contextmanager
-def _reading_state(path: Path) -> Iterator[None]:
-    """:func:`foam.errors.reading` with the resume fix, also over readers that name their own."""
-    try:
-        with reading(path, RESUME_FIX):
-            yield
-    except InputFileError as error:
-        if error.fix == RESUME_FIX:
-            raise
-        raise InputFileError(error.path, error.problem, RESUME_FIX) from error
-
-
-def _step_name(step: int) -> str:
-    return f"{step:06d}"  # LeRobot's naming: folders sort by step
-
-
-def _replace_dir(temp: Path, final: Path) -> None:
-    """Move ``temp`` to ``final``; a leftover ``final`` (a crash before ``last`` moved) goes."""
-    if final.exists():
-        stale = final.with_name(f".{final.name}.stale")
-        shutil.rmtree(stale, ignore_errors=True)
-        os.replace(final, stale)
-        os.replace(temp, final)
-        shutil.rmtree(stale)
-    else:
-        os.replace(temp, final)
-
-
-def _point_last(checkpoints: Path, name: str) -> None:
-    temp = checkpoints / f".{LAST}.tmp"
-    temp.unlink(missing_ok=True)
-    try:
-        temp.symlink_to(name, target_is_directory=True)
-    except OSError:
-        temp.write_text(name + "\n")
-    os.replace(temp, checkpoints / LAST)
-
-
-def _save_optimizer(optimizer: torch.optim.Optimizer, directory: Path) -> None:
-    """Moment tensors to safetensors, parameter groups (and any scalar state) to JSON."""
-    state = optimizer.state_dict()
-    tensors, scalars = {}, {}
-    for index, values in state["state"].items():
-        for key, value in values.items():
-            if torch.is_tensor(value):
-                tensors[f"{index}.{key}"] = value.detach().contiguous().cpu()
-            else:
-                scalars[f"{index}.{key}"] = value
-    save_file(tensors, directory / OPTIMIZER_TENSORS)
-    text = json.dumps({"param_groups": state["param_groups"], "scalars": scalars}, indent=2)
-    (directory / OPTIMIZER_FILE).write_text(text + "\n")
-
-
-def _load_optimizer(
-    optimizer: torch.optim.Optimizer, directory: Path, device: torch.device
-) -> None:
-    with _reading_state(directory / OPTIMIZER_FILE):
-        saved = json.loads((directory / OPTIMIZER_FILE).read_text())
-        scalars, saved_groups = dict(saved["scalars"]), list(saved["param_groups"])
-    state: dict[int, dict[str, Any]] = {}
-    # safetensors names CPUs "cpu" only; accelerate's multi-process CPU device is "cpu:0".
-    where = "cpu" if device.type == "cpu" else str(device)
-    with _reading_state(directory / OPTIMIZER_TENSORS):
-        flat = {**load_file(directory / OPTIMIZER_TENSORS, device=where), **scalars}
-        for name, value in flat.items():
-            index, key = name.split(".", 1)
-            state.setdefault(int(index), {})[key] = value
-        # JSON turned tuples (AdamW's betas) into lists; "params" stays a list.
-        groups = [{k: tuple(v) if isinstance(v, list) and k != "params" else v
-                   for k, v in g.items()} for g in saved_groups]
-        optimizer.load_state_dict({"state": state, "param_groups": groups})
-
-
-def _rng_state(device: torch.device) -> dict[str, Any]:
-    version, internal, gauss = random.getstate()
-    kind, keys, position, has_gauss, cached = np.random.get_state()
-    state = {
-        "python": [version, list(internal), gauss],
-        "numpy": [kind, keys.tolist(), int(position), int(has_gauss), float(cached)],
-        "torch": torch.get_rng_state().tolist(),
-    }
-    if device.type == "cuda":
-        state["cuda"] = torch.cuda.get_rng_state(device).tolist()
-    return state
-
-
-def _set_rng_state(state: Mapping[str, Any], device: torch.device) -> None:
-    version, internal, gauss = state["python"]
-    random.setstate((version, tuple(internal), gauss))
-    kind, keys, position, has_gauss, cached = state["numpy"]
-    np.random.set_state((kind, np.array(keys, dtype=np.uint32), position, has_gauss, cached))
-    torch.set_rng_state(torch.tensor(state["torch"], dtype=torch.uint8))
-    if device.type == "cuda" and "cuda" in state:
-        torch.cuda.set_rng_state(torch.tensor(state["cuda"], dtype=torch.uint8), device)
-
-
-# --------------------------------------------------------------------------------------------
-# Logs and plots
-
-
-class _RunLog:
-    """train_log.jsonl, TensorBoard and (optionally) W&B; the main process only."""
-
-    def __init__(self, out: Path, config: TrainConfig, start_step: int):
-        from torch.utils.tensorboard import SummaryWriter
-
-        out.mkdir(parents=True, exist_ok=True)
-        self.path = out / TRAIN_LOG
-        if start_step:
-            _truncate_log(self.path, start_step)
-        self.file = self.path.open("a")
-        # purge_step drops events a crashed run logged after the checkpoint resumed from.
-        self.tensorboard = SummaryWriter(str(out / TENSORBOARD_DIR),
-                                         purge_step=start_step + 1 if start_step else None)
-        self.wandb = None
-        if config.wandb:
-            try:
-                import wandb
-            except ImportError as error:
-                raise ImportError("--wandb needs Weights & Biases: pip install wandb") from error
-            self.wandb = wandb.init(project="foam", name=out.name, dir=str(out),
-                                    config=config.to_dict())
-
-    def write(self, record: Mapping[str, Any]) -> None:
-        self.file.write(json.dumps(record) + "\n")
-        self.file.flush()
-        step = record["step"]
-        for key, value in record.items():
-            if key in ("step", "epoch"):
-                continue
-            if key.startswith("val_"):
-                tag = f"val/{key[4:]}"
-            elif key in ("lr", "backbone_lr", "samples_per_s", "data_time_fraction", "step_time_s"):
-                tag = f"perf/{key}"
-            else:
-                tag = f"train/{key}"
-            self.tensorboard.add_scalar(tag, value, step)
-        if self.wandb is not None:
-            self.wandb.log(dict(record), step=step)
-
-    def close(self) -> None:
-        self.file.close()
-        self.tensorboard.close()
-        if self.wandb is not None:
-            self.wandb.finish()
-
-
-def _truncate_log(path: Path, step: int) -> None:
-    """Drop records after ``step``: a crashed run may have logged past its last checkpoint."""
-    if not path.exists():
-        return
-    kept = []
-    for line in path.read_text(errors="replace").splitlines():
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError:  # half a line: the crash came mid-write
-            continue
-        if isinstance(record, dict) and record.get("step", step + 1) <= step:
-            kept.append(line)
-    temp = path.with_name(f".{path.name}.tmp")
-    temp.write_text("".join(line + "\n" for line in kept))
-    os.replace(temp, path)
-
-
-def read_log(path: str | Path) -> list[dict[str, Any]]:
-    """The records of a train_log.jsonl."""
-    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
-
-
-def plot_losses(log_path: str | Path, png_path: str | Path) -> Path:
-    """One panel per loss term (train line, val markers) from a train_log.jsonl, as a PNG."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    records = read_log(log_path)
-    perf = {"step", "epoch", "lr", "backbone_lr", "samples_per_s", "data_time_fraction",
-            "step_time_s", "grad_norm"}
-    terms = ["loss"] + sorted({k for r in records for k in r
-                               if k not in perf and not k.startswith("val_") and k != "loss"})
-    figure = Figure(figsize=(4 * len(terms), 3.2), layout="constrained")
-    FigureCanvasAgg(figure)
-    for axes, term in zip(figure.subplots(1, len(terms), squeeze=False)[0], terms, strict=True):
-        for prefix, style in (("", {"linewidth": 1}), ("val_", {"marker": "o", "markersize": 3})):
-            points = [(r["step"], r[prefix + term]) for r in records if prefix + term in r]
-            if points:
-                axes.plot(*zip(*points), label="val" if prefix else "train", **style)
-        values = [r[p + term] for r in records for p in ("", "val_") if p + term in r]
-        if values and min(values) > 0:
-            axes.set_yscale("log")
-        axes.set_title(term)
-        axes.set_xlabel("step")
-        axes.grid(alpha=0.3)
-        axes.legend()
-    png_path = Path(png_path)
-    temp = png_path.with_name(f".{png_path.name}.tmp.png")
-    figure.savefig(temp, dpi=100)
-    os.replace(temp, png_path)
-    return png_path
-
