@@ -120,6 +120,11 @@ def test_eval_of_a_run_whose_last_link_is_dangling(checkpoint, tmp_path, capsys)
     line = _error_line(capsys)
     assert str(checkpoints / "last") in line and "points to 000030, which does not exist" in line
     assert "ln -sfn" in line and not (tmp_path / "eval").exists()
+    (checkpoints / "last").unlink()
+    (checkpoints / "last").write_text("000030\n")  # where links were refused
+    assert main(_eval_argv(tmp_path / "run", tmp_path / "eval")) == 2
+    line = _error_line(capsys)
+    assert "000030, which is not a checkpoint folder" in line and "pick a checkpoint folder" in line
 
 
 # --- foam eval --goal recorded with a wrong or damaged goal source -----------------------------

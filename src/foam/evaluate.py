@@ -119,7 +119,8 @@ def resolve_checkpoint(path: str | Path) -> Path:
             target = path / "checkpoints" / last.read_text().strip()
         if (target / "config.json").is_file():
             return target
-        raise FileNotFoundError(f"{last} names {target}, which is not a checkpoint folder")
+        raise FileNotFoundError(f"{last} names {target}, which is not a checkpoint folder; write "
+                                "an existing step folder's name into it or pick a checkpoint folder")
     raise FileNotFoundError(f"{path} is neither a checkpoint folder (config.json, "
                             "model.safetensors, stats.json) nor a training folder with "
                             "checkpoints/last")
