@@ -35,6 +35,7 @@ import hashlib
 import json
 import os
 from collections.abc import Iterator, Mapping, Sequence
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -87,10 +88,11 @@ class EpisodeFileError(InputFileError, EpisodeError):
 
 
 def _episode_fix(path: Path) -> str:
-    return f"re-record it or move it out of {path.parent} (`foam data check {path.parent}` lists every bad file)"
+    folder = path.parent
+    return f"re-record it or move it out of {folder} (`foam data check {folder}` lists every bad file)"
 
 
-def _reading(path: Path):
+def _reading(path: Path) -> AbstractContextManager[None]:
     """Any failure to read ``path`` inside the block becomes an EpisodeFileError naming it."""
     return reading(path, _episode_fix(path), EpisodeFileError)
 
