@@ -9,6 +9,7 @@ inherit), or ``register_scenario`` in the running process.
 from __future__ import annotations
 
 import difflib
+import hashlib
 import importlib
 import importlib.util
 import os
@@ -34,23 +35,32 @@ ENV_VAR = "FOAM_SCENARIOS"
 _REGISTERED: dict[str, Scenario] = {}
 
 
+def _module_name(path: Path) -> str:
+    """A module name per file, so two scenario files with the same name do not collide."""
+    digest = hashlib.sha1(str(path).encode()).hexdigest()[:8]
+    return f"foam_user_scenario_{path.stem}_{digest}"
+
+
 def _import_source(source: str) -> object:
     """A module by dotted name, or by file path when ``source`` ends in ``.py``."""
     try:
-        if source.endswith(".py"):
-            path = Path(source).expanduser().resolve()
-            name = f"foam_user_scenarios.{path.stem}"
-            if name not in sys.modules:
-                spec = importlib.util.spec_from_file_location(name, path)
-                if spec is None or not path.is_file():
-                    raise FileNotFoundError(f"no such file {path}")
-                module = importlib.util.module_from_spec(spec)
-                sys.modules[name] = module
+        if not source.endswith(".py"):
+            return importlib.import_module(source)
+        path = Path(source).expanduser().resolve()
+        name = _module_name(path)
+        if name not in sys.modules:
+            spec = importlib.util.spec_from_file_location(name, path)
+            if spec is None or not path.is_file():
+                raise FileNotFoundError(f"no such file {path}")
+            module = importlib.util.module_from_spec(spec)
+            sys.modules[name] = module  # dataclasses look their module up while it executes
+            try:
                 spec.loader.exec_module(module)  # type: ignore[union-attr]
-            return sys.modules[name]
-        return importlib.import_module(source)
+            except BaseException:
+                del sys.modules[name]
+                raise
+        return sys.modules[name]
     except Exception as error:
-        sys.modules.pop(f"foam_user_scenarios.{Path(source).stem}", None)
         raise ImportError(f"cannot load scenario module {source!r} ({type(error).__name__}: {error}); "
                           f"fix the module or remove it from {ENV_VAR}") from None
 
