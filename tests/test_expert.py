@@ -13,7 +13,7 @@ PER_SCENARIO = 8
 def _sampled_tasks() -> list[str]:
     """Every task of scenarios with up to 8 tasks; of larger grids, 8 spread over the grid
     (stride n/8, shifted one along per pick, so Cover Markers' 8 hit each arm 4 times and each
-    colour and marker twice). The 50-seed expert table in docs/benchmark.md covers every task."""
+    colour and marker twice). benchmarks/expert_table.py runs every task on 50 seeds (docs/benchmark.md)."""
     by_scenario: dict[str, list[str]] = {}
     for task in foam.tasks():
         by_scenario.setdefault(task.scenario, []).append(task.name)
