@@ -255,6 +255,20 @@ def test_resuming_with_other_settings_fails_clearly(foam_run, data_dir, changes,
         run(data_dir, out, steps=10, resume=True, **changes)
 
 
+def test_a_checkpoint_older_than_a_config_field_resumes_with_its_default(data_dir, tmp_path):
+    out = tmp_path / "run"
+    run(data_dir, out, steps=2, save_every=2, eval_every=2)
+    config_file = out / "checkpoints" / "last" / "config.json"
+    saved = json.loads(config_file.read_text())
+    # As a checkpoint written before these fields existed (their defaults are "off").
+    del saved["query_every"], saved["instruction_dropout"]
+    config_file.write_text(json.dumps(saved))
+    assert run(data_dir, out, steps=3, save_every=2, eval_every=2, resume=True).start_step == 2
+    with pytest.raises(ResumeMismatchError, match="query_every"):
+        run(data_dir, out, steps=4, resume=True,
+            policy_overrides={**tiny_overrides("foam"), "query_every": 2})
+
+
 def test_resume_at_the_last_step_trains_nothing(foam_run, data_dir):
     out, _ = foam_run
     before = weights(out)

@@ -853,7 +853,9 @@ def _check_same_run(config: TrainConfig, checkpoint: Path) -> None:
 
 def _check_same_policy(policy_config: PolicyConfig, checkpoint: Path) -> None:
     with reading_state(checkpoint / CONFIG_FILE):
-        saved = dict(json.loads((checkpoint / CONFIG_FILE).read_text()))
+        # Through PolicyConfig, so a field added since the checkpoint was written takes its
+        # default, which is what that run computed with.
+        saved = PolicyConfig.from_dict(json.loads((checkpoint / CONFIG_FILE).read_text())).to_dict()
     now = policy_config.to_dict()
     differences = [f"{k}={saved.get(k)!r} (now {now.get(k)!r})"
                    for k in sorted(set(saved) | set(now)) if saved.get(k) != now.get(k)]
