@@ -46,6 +46,11 @@ class Block:
         return self.size
 
     @property
+    def grasp_height(self) -> float:
+        """Where the pads close, above the centre, so the fingertips clear the table."""
+        return 0.3 * self.half
+
+    @property
     def joint(self) -> str:
         return f"{self.name}/free"
 

@@ -19,9 +19,9 @@ from foam.sim.robot import ARMS
 from foam.sim.sampling import Range, uniform
 from foam.sim.scenario import Scenario, TaskSpec
 from foam.sim.scenarios.pick_blocks import (SEEN_LAYOUT, PickBlocksOptions, between_fingers, block_name,
-                                            build_blocks, gripping, sample_blocks)
+                                            build_blocks, grasp_yaw, gripping, near, sample_blocks)
 from foam.sim.scene import SceneConfig
-from foam.sim.skills import OPEN, Timing, go_home, grasp_from_above, nearest_symmetric_yaw, place, tool_yaw
+from foam.sim.skills import OPEN, Timing, go_home, grasp_from_above, place
 
 # Marker name -> (x, y) direction in the grid: "upper" is farther from the robot (+x), "left" is +y.
 MARKERS: dict[str, tuple[int, int]] = {"upper_left": (1, 1), "upper_right": (1, -1), "lower_left": (-1, 1),
@@ -134,16 +134,14 @@ def _progress(sim: Sim, task: TaskSpec, options: CoverMarkersOptions, scene: Sce
         return 3
     if held or between_fingers(sim, arm, block, options):
         return 2
-    tcp, _ = sim.tcp_pose(arm)
-    return 1 if np.linalg.norm((tcp - sim.body_pos(block))[:2]) < 0.05 else 0
+    return 1 if near(sim, arm, block) else 0
 
 
 def _plan(sim: Sim, task: TaskSpec, options: CoverMarkersOptions, scene: SceneConfig) -> Plan:
     arm, block = task["arm"], _target(task)
     home_pos, home_rot = sim.tcp_pose(arm)
-    block_yaw = float(np.arctan2(sim.body_mat(block)[1, 0], sim.body_mat(block)[0, 0]))
-    yaw = nearest_symmetric_yaw(block_yaw, tool_yaw(home_rot))
-    grasp_height = 0.3 * options.block.half
+    yaw = grasp_yaw(sim, block, home_rot)
+    grasp_height = options.block.grasp_height
     goal = sim.site_pos(marker_site(task["marker"])) + np.array([0.0, 0.0, options.block.half + options.place_gap])
     waypoints = grasp_from_above(sim.body_pos(block), yaw, grasp_height, timing=options.timing)
     waypoints += place(goal, yaw, grasp_height, timing=options.timing)

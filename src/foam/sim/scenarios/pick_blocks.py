@@ -87,6 +87,18 @@ def gripping(sim: Sim, side: str, block: str, options: PickBlocksOptions) -> boo
     return between_fingers(sim, side, block, options) and sim.gripper_closure(side) > options.grip_closure
 
 
+def near(sim: Sim, side: str, block: str) -> bool:
+    """``side``'s tcp is within 5 cm of the block in the table plane (progress stage 1)."""
+    tcp, _ = sim.tcp_pose(side)
+    return bool(np.linalg.norm((tcp - sim.body_pos(block))[:2]) < 0.05)
+
+
+def grasp_yaw(sim: Sim, block: str, tool_rotation: np.ndarray) -> float:
+    """The top-grasp yaw on the block's faces nearest the tool's current yaw."""
+    block_yaw = float(np.arctan2(sim.body_mat(block)[1, 0], sim.body_mat(block)[0, 0]))
+    return nearest_symmetric_yaw(block_yaw, tool_yaw(tool_rotation))
+
+
 def _target(task: TaskSpec) -> str:
     return block_name(task["side"], task["colour"])
 
@@ -113,18 +125,14 @@ def _progress(sim: Sim, task: TaskSpec, options: PickBlocksOptions, scene: Scene
     if between and sim.gripper_closure(side) > options.grip_closure:
         lifted = sim.body_pos(block)[2] - options.block.half > scene.surface_height + 0.01
         return 3 if lifted else 2
-    tcp, _ = sim.tcp_pose(side)
-    return 1 if np.linalg.norm((tcp - sim.body_pos(block))[:2]) < 0.05 else 0
+    return 1 if near(sim, side, block) else 0
 
 
 def _plan(sim: Sim, task: TaskSpec, options: PickBlocksOptions, scene: SceneConfig) -> Plan:
     side, block = task["side"], _target(task)
     home_pos, home_rot = sim.tcp_pose(side)
-    block_yaw = float(np.arctan2(sim.body_mat(block)[1, 0], sim.body_mat(block)[0, 0]))
-    yaw = nearest_symmetric_yaw(block_yaw, tool_yaw(home_rot))
-    # Close the pads a little above the block's centre so the fingertips clear the table.
-    grasp_height = 0.3 * options.block.half
-    waypoints = grasp_from_above(sim.body_pos(block), yaw, grasp_height, timing=options.timing)
+    yaw = grasp_yaw(sim, block, home_rot)
+    waypoints = grasp_from_above(sim.body_pos(block), yaw, options.block.grasp_height, timing=options.timing)
     waypoints += go_home(home_pos, home_rot, sim.arms[side].home, CLOSED, options.timing.home)
     return Plan({side: waypoints})
 

@@ -17,11 +17,11 @@ from foam.sim.expert import Plan
 from foam.sim.handles import Sim
 from foam.sim.robot import ARMS
 from foam.sim.scenario import Scenario, TaskSpec
-from foam.sim.scenarios.pick_blocks import (SEEN_LAYOUT, PickBlocksOptions, block_name, build_blocks, gripping,
-                                            sample_blocks)
+from foam.sim.scenarios.pick_blocks import (SEEN_LAYOUT, PickBlocksOptions, block_name, build_blocks, grasp_yaw,
+                                            gripping, near, sample_blocks)
 from foam.sim.scene import SceneConfig
 from foam.sim.skills import (CLOSED, OPEN, Timing, give, go_home, grasp_from_above, nearest_symmetric_yaw, present,
-                             receive, tool_yaw, wait_for, withdraw)
+                             receive, wait_for, withdraw)
 
 
 def other_arm(side: str) -> str:
@@ -73,8 +73,7 @@ def _progress(sim: Sim, task: TaskSpec, options: TransferOptions, scene: SceneCo
         return 3
     if gripping(sim, giver, block, options):
         return 2
-    tcp, _ = sim.tcp_pose(giver)
-    return 1 if np.linalg.norm((tcp - sim.body_pos(block))[:2]) < 0.05 else 0
+    return 1 if near(sim, giver, block) else 0
 
 
 def handover_point(task: TaskSpec, options: TransferOptions) -> np.ndarray:
@@ -93,12 +92,11 @@ def _plan(sim: Sim, task: TaskSpec, options: TransferOptions, scene: SceneConfig
     giver, receiver, block = task["side"], task["receiver"], _target(task)
     timing = options.timing
     homes = {side: sim.tcp_pose(side) for side in ARMS}
-    block_yaw = float(np.arctan2(sim.body_mat(block)[1, 0], sim.body_mat(block)[0, 0]))
-    yaw = nearest_symmetric_yaw(block_yaw, tool_yaw(homes[giver][1]))
+    yaw = grasp_yaw(sim, block, homes[giver][1])
     # Presented with the tool's x along world x (yaw 0 or pi, whichever is the smaller turn):
     # the giver's fingers are then on the block's ±y faces, the ±x faces free for the receiver.
     present_yaw = nearest_symmetric_yaw(0.0, yaw, symmetry=np.pi)
-    grasp_height = 0.3 * options.block.half
+    grasp_height = options.block.grasp_height
     point = handover_point(task, options)
 
     giver_plan = grasp_from_above(sim.body_pos(block), yaw, grasp_height, timing=timing)
