@@ -192,7 +192,7 @@ def _replace_dataset(file: h5py.File, key: str, data: np.ndarray) -> None:
 CORRUPTIONS = {
     "wrong_shape": (
         lambda f: _replace_dataset(f, QPOS_KEY, np.zeros((30, 13), np.float32)),
-        "/observations/qpos is (30, 13) float32, expected (T, 14) float32",
+        "/observations/qvel is (30, 14), expected the width of /observations/qpos (30, 13)",
     ),
     "missing_key": (lambda f: f.__delitem__(ACTION_KEY), "missing /action"),
     "nan_action": (
@@ -206,7 +206,7 @@ CORRUPTIONS = {
     ),
     "wrong_dtype": (
         lambda f: _replace_dataset(f, ACTION_KEY, np.zeros((30, 14), np.float64)),
-        "/action is (30, 14) float64, expected (T, 14) float32",
+        "/action is (30, 14) float64, expected (T, D) float32",
     ),
     "future_version": (
         lambda f: f.attrs.__setitem__("format_version", FORMAT_VERSION + 1),

@@ -62,6 +62,7 @@ __all__ = [
     "checkpoint_step",
     "episode_seeds",
     "evaluate",
+    "policy_runner",
     "resolve_checkpoint",
 ]
 
@@ -254,7 +255,7 @@ class _Roller:
             return self.torch.autocast(self.device.type, dtype=self.torch.bfloat16)
         return contextlib.nullcontext()
 
-    def _episode_inputs(self, instruction: str, goal: np.ndarray | None) -> dict[str, Any]:
+    def episode_inputs(self, instruction: str, goal: np.ndarray | None) -> dict[str, Any]:
         """What stays fixed for a rollout: the instruction embedding and the encoded goal."""
         inputs = {}
         if self.instructions is not None:
@@ -331,7 +332,7 @@ class _Roller:
         if self.uses_goal and goal is None:
             raise ValueError(f"goal provider {self.goal.name!r} gave no goal image for a "
                              "goal-conditioned policy")
-        inputs = self._episode_inputs(instruction, goal)
+        inputs = self.episode_inputs(instruction, goal)
         disturbance = None
         if settings.disturbance is not None:
             rng = np.random.default_rng([job.seed, DISTURBANCE_STREAM])
@@ -365,6 +366,24 @@ class _Roller:
         finally:
             if disturbance is not None:
                 record["disturbance"] = disturbance.record()
+
+
+def policy_runner(checkpoint: str | Path, *, agg_range: int = 100, agg_lambda: float = 0.01,
+                  query_every: int | None = None, render_size: tuple[int, int] | None = None,
+                  bf16: bool = False, device: str = "cpu") -> _Roller:
+    """The evaluator's policy in the loop for other loops (``foam deploy``): the loaded policy,
+    its instruction table and temporal aggregator, ``episode_inputs(instruction, goal)`` and
+    ``predict(observation, inputs)``; the same frames and actions as an evaluation rollout."""
+    from foam.policy.policy import check_checkpoint
+
+    checkpoint = resolve_checkpoint(checkpoint)
+    config = check_checkpoint(checkpoint)
+    settings = _Settings(
+        checkpoint=checkpoint, goal=NoGoal(), disturbance=None, agg_range=agg_range,
+        agg_lambda=agg_lambda, query_every=config.query_every if query_every is None else query_every,
+        max_steps=1, render_size=render_size or recorded_image_size(checkpoint), bf16=bf16,
+        device=device, threads=1, video_dir=None, video_suffix="")
+    return _Roller(settings)
 
 
 _WORKER: _Roller | None = None

@@ -39,7 +39,6 @@ from torch.utils.data import Dataset, Sampler
 
 from foam.data.episode import (
     GOAL_CAMERA,
-    STATE_DIM,
     check_consistent,
     files_fingerprint,
     iter_frames,
@@ -315,7 +314,7 @@ class EpisodeDataset(Dataset):
         # fixed point once re-queried every step. Such samples learn to start right away.
         first = start + max(step, int(self._onsets[episode]))
         n_valid = min(self.chunk_size, start + length - first)
-        action = np.empty((self.chunk_size, STATE_DIM), np.float32)
+        action = np.empty((self.chunk_size, self._actions.shape[1]), np.float32)
         action[:n_valid] = self._actions[first : first + n_valid]
         action[n_valid:] = self._actions[start + length - 1]
         return {

@@ -8,10 +8,12 @@ One file per episode, ACT/FoAM-compatible so existing ACT-style loaders read it 
     /action                         (T, 14) float32   absolute joint targets + gripper commands
     /initial_state                  (S,) float64      restores the scene exactly (env reset option)
     /goal_image                     (H, W, 3) uint8   the last head frame, readable without the video
-    root attributes: sim=True, task, instruction, scenario, category, seed, fps, format_version,
+    root attributes: sim, task, instruction, scenario, category, seed, fps, format_version,
                      plus any recorder extras (plain scalars or strings)
 
-The 14 columns follow :data:`STATE_NAMES`: [left j1..j6, left gripper, right j1..j6, right gripper].
+The simulator's 14 columns follow :data:`STATE_NAMES`: [left j1..j6, left gripper, right j1..j6,
+right gripper]. Other robots (a 7-joint arm and a gripper, imported or deployed) store their own
+widths D (qpos, qvel) and A (action); ``sim`` is False for episodes from real hardware.
 
 Image codec. Measured on one 450-frame 480x640 episode (2 shared CPU cores, synthetic sim-like frames
 and a MuJoCo render gave the same ranking): raw 415 MB; gzip level 4 47-60 MB in 3.2-3.9 s;
@@ -87,6 +89,11 @@ class EpisodeFileError(InputFileError, EpisodeError):
         super().__init__(path, problem, fix or _episode_fix(Path(path)))
 
 
+def column_names(width: int) -> tuple[str, ...]:
+    """Names of a state/action array's columns: the simulator's for 14, else ``dim0``.."""
+    return STATE_NAMES if width == STATE_DIM else tuple(f"dim{i}" for i in range(width))
+
+
 def _episode_fix(path: Path) -> str:
     folder = path.parent
     return f"re-record it or move it out of {folder} (`foam data check {folder}` lists every bad file)"
@@ -119,6 +126,7 @@ class Episode:
     images: dict[str, np.ndarray] = field(default_factory=dict)
     goal_image: np.ndarray | None = None
     extras: dict[str, str | int | float | bool] = field(default_factory=dict)
+    sim: bool = True
 
     def __post_init__(self) -> None:
         self.qpos = np.asarray(self.qpos, dtype=np.float32)
@@ -151,6 +159,8 @@ class EpisodeInfo:
     length: int
     cameras: tuple[str, ...]
     image_size: tuple[int, int]
+    state_dim: int = STATE_DIM
+    action_dim: int = STATE_DIM
 
 
 @dataclass
@@ -242,7 +252,7 @@ def _image_filters(codec: Codec) -> dict[str, Any]:
 
 
 def _write_contents(file: h5py.File, episode: Episode, image_filters: dict[str, Any]) -> None:
-    file.attrs["sim"] = True
+    file.attrs["sim"] = bool(episode.sim)
     file.attrs["format_version"] = FORMAT_VERSION
     for name in _STRING_ATTRS:
         file.attrs[name] = getattr(episode, name)
@@ -250,9 +260,8 @@ def _write_contents(file: h5py.File, episode: Episode, image_filters: dict[str, 
         file.attrs[name] = int(getattr(episode, name))
     for name, value in episode.extras.items():
         file.attrs[name] = value
-    names = json.dumps(STATE_NAMES)
     for key, values in ((QPOS_KEY, episode.qpos), (QVEL_KEY, episode.qvel), (ACTION_KEY, episode.action)):
-        file.create_dataset(key, data=values).attrs["names"] = names
+        file.create_dataset(key, data=values).attrs["names"] = json.dumps(column_names(values.shape[1]))
     file.create_dataset(INITIAL_STATE_KEY, data=episode.initial_state)
     images = file.create_group(IMAGES_GROUP)
     for camera, frames in episode.images.items():
@@ -285,7 +294,7 @@ class _ArrayLayout:
 def episode_problems(episode: Episode) -> list[str]:
     """Every way the in-memory ``episode`` breaks the schema (empty when it is valid)."""
     attrs: dict[str, Any] = {name: getattr(episode, name) for name in (*_STRING_ATTRS, *_INT_ATTRS)}
-    attrs.update(sim=True, format_version=FORMAT_VERSION)
+    attrs.update(sim=episode.sim, format_version=FORMAT_VERSION)
     arrays = {
         QPOS_KEY: episode.qpos,
         QVEL_KEY: episode.qvel,
@@ -325,8 +334,8 @@ def _attribute_problems(attrs: Mapping[str, Any]) -> list[str]:
         newer = isinstance(version, int) and version > FORMAT_VERSION
         hint = "written by a newer foam; upgrade foam" if newer else "unsupported; re-record it"
         problems.append(f"format_version {version} is not {FORMAT_VERSION} ({hint})")
-    if attrs.get("sim") is not True:
-        problems.append(f"root attribute 'sim' is {attrs.get('sim')!r}, expected True")
+    if not isinstance(attrs.get("sim"), (bool, np.bool_)):
+        problems.append(f"root attribute 'sim' is {attrs.get('sim')!r}, expected True or False")
     for name in _STRING_ATTRS:
         value = attrs.get(name)
         if not isinstance(value, str) or not value:
@@ -357,8 +366,12 @@ def _state_layout_problems(layouts: Mapping[str, _ArrayLayout]) -> list[str]:
         layout = layouts.get(key)
         if layout is None:
             problems.append(f"missing /{key}")
-        elif len(layout.shape) != 2 or layout.shape[1] != STATE_DIM or layout.dtype != np.float32:
-            problems.append(f"/{key} is {layout.shape} {layout.dtype}, expected (T, {STATE_DIM}) float32")
+        elif len(layout.shape) != 2 or layout.shape[1] < 1 or layout.dtype != np.float32:
+            problems.append(f"/{key} is {layout.shape} {layout.dtype}, expected (T, D) float32 "
+                            f"(D = {STATE_DIM} for the simulator)")
+    qpos, qvel = layouts.get(QPOS_KEY), layouts.get(QVEL_KEY)
+    if qpos is not None and qvel is not None and qpos.shape[1:] != qvel.shape[1:]:
+        problems.append(f"/{QVEL_KEY} is {qvel.shape}, expected the width of /{QPOS_KEY} {qpos.shape}")
     state = layouts.get(INITIAL_STATE_KEY)
     if state is None:
         problems.append(f"missing /{INITIAL_STATE_KEY}")
@@ -459,6 +472,7 @@ def read_episode(path: str | Path, load_images: bool = True, cameras: Sequence[s
             images={camera: images[camera][()] for camera in selected} if load_images else {},
             goal_image=file[GOAL_IMAGE_KEY][()],
             extras={name: value for name, value in attrs.items() if name not in _CORE_ATTRS},
+            sim=bool(attrs["sim"]),
         )
     # A NaN here would surface only as non-finite normalisation stats or a NaN loss, far from
     # the file that holds it.
@@ -488,6 +502,8 @@ def read_info(path: str | Path) -> EpisodeInfo:
             length=int(file[ACTION_KEY].shape[0]),
             cameras=tuple(images),
             image_size=(int(head.shape[1]), int(head.shape[2])),
+            state_dim=int(file[QPOS_KEY].shape[1]),
+            action_dim=int(file[ACTION_KEY].shape[1]),
         )
 
 
@@ -516,8 +532,8 @@ def describe_episodes(files: Sequence[str | Path]) -> DatasetInfo:
     return DatasetInfo(
         cameras=first.cameras,
         image_size=first.image_size,
-        state_dim=STATE_DIM,
-        action_dim=STATE_DIM,
+        state_dim=first.state_dim,
+        action_dim=first.action_dim,
         fps=first.fps,
         max_length=max(info.length for info in infos),
         tasks=tuple(sorted({info.task for info in infos})),
@@ -527,10 +543,10 @@ def describe_episodes(files: Sequence[str | Path]) -> DatasetInfo:
 
 
 def check_consistent(infos: Sequence[EpisodeInfo]) -> None:
-    """Raise naming the first file whose cameras, image size or fps differ from the first file's."""
+    """Raise naming the first file whose cameras, image size, fps or widths differ from the first's."""
     first = infos[0]
     for info in infos[1:]:
-        for name in ("cameras", "image_size", "fps"):
+        for name in ("cameras", "image_size", "fps", "state_dim", "action_dim"):
             if getattr(info, name) != getattr(first, name):
                 raise ValueError(
                     f"{info.path.name} has {name}={getattr(info, name)} but {first.path.name} has "

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from foam.data.episode import STATE_NAMES, files_fingerprint, read_episode
+from foam.data.episode import column_names, files_fingerprint, read_episode
 from foam.errors import InputFileError, reading
 
 logger = logging.getLogger(__name__)
@@ -62,7 +62,7 @@ class NormStats:
     def to_dict(self) -> dict[str, Any]:
         return {
             "format_version": STATS_FORMAT_VERSION,
-            "names": list(STATE_NAMES),
+            "names": list(column_names(len(self.qpos.mean))),
             "min_std": self.min_std,
             "qpos": self.qpos.to_dict(),
             "action": self.action.to_dict(),
@@ -141,10 +141,11 @@ def compute_stats(files: Sequence[str | Path], min_std: float = MIN_STD) -> Norm
     """Statistics over every step of every episode in ``files`` (images are not read)."""
     if not files:
         raise ValueError("compute_stats needs at least one episode file")
-    qpos = _RunningMoments(len(STATE_NAMES))
-    action = _RunningMoments(len(STATE_NAMES))
+    qpos = action = None
     for path in files:
         episode = read_episode(path, load_images=False)
+        if qpos is None:  # widths from the data: 14 in the simulator, any on other robots
+            qpos, action = _RunningMoments(episode.qpos.shape[1]), _RunningMoments(episode.action.shape[1])
         qpos.add(episode.qpos)
         action.add(episode.action)
     return NormStats(qpos=qpos.result(min_std), action=action.result(min_std), min_std=min_std)
