@@ -26,6 +26,7 @@ SCENARIO_MODULES: tuple[str, ...] = (
     "foam.sim.scenarios.cover_markers",
     "foam.sim.scenarios.open_drawer",
     "foam.sim.scenarios.close_drawer",
+    "foam.sim.scenarios.put_in_drawer",
 )
 
 

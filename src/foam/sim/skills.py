@@ -19,6 +19,18 @@ def down_rotation(yaw: float) -> np.ndarray:
     return np.column_stack([x, np.cross(z, x), z])
 
 
+def leaned_down_rotation(yaw: float, lean: float, toward: np.ndarray) -> np.ndarray:
+    """``down_rotation(yaw)`` with the tool axis leaned ``lean`` rad from vertical towards the
+    horizontal direction ``toward`` (perpendicular to the tool x axis): an arm reaches farther
+    across the robot's midline that way than pointing straight down."""
+    x = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    d = np.array([toward[0], toward[1], 0.0])
+    d -= d.dot(x) * x
+    d /= np.linalg.norm(d)
+    z = np.sin(lean) * d - np.cos(lean) * np.array([0.0, 0.0, 1.0])
+    return np.column_stack([x, np.cross(z, x), z])
+
+
 def approach_rotation(approach: np.ndarray, pitch: float = 0.0, yaw: float = 0.0) -> np.ndarray:
     """tcp pointing along the horizontal ``approach`` turned ``yaw`` rad about the vertical and
     tilted ``pitch`` rad downward, fingers closing in the vertical plane through it (around a
@@ -143,13 +155,14 @@ def wait_for(waiting: list[Waypoint], label: str, other: list[Waypoint], other_l
 
 
 def place(position: np.ndarray, yaw: float, grasp_height: float, clearance: float = 0.08,
-          timing: Timing = Timing()) -> list[Waypoint]:
+          timing: Timing = Timing(), rotation: np.ndarray | None = None) -> list[Waypoint]:
     """Carry a held object above ``position`` (where its centre goes), lower it, open, rise.
 
     ``grasp_height`` is the tcp height above the object's centre that it was grasped at, so the
-    object arrives with its centre on ``position``.
+    object arrives with its centre on ``position``. ``rotation`` replaces the tool pointing
+    straight down at ``yaw`` (e.g. a ``leaned_down_rotation``).
     """
-    rot = down_rotation(yaw)
+    rot = down_rotation(yaw) if rotation is None else rotation
     down = position + np.array([0.0, 0.0, grasp_height])
     above = down + np.array([0.0, 0.0, clearance])
     return [

@@ -8,12 +8,13 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
+from foam.sim.expert import Waypoint
 from foam.sim.handles import Sim
 from foam.sim.props import Cabinet, yaw_quat
 from foam.sim.sampling import PoseRange
 from foam.sim.scenario import TaskSpec
 from foam.sim.scene import SceneConfig
-from foam.sim.skills import Timing
+from foam.sim.skills import Timing, pull_handle, reach_pitch
 
 DRAWERS = ("top", "middle", "bottom")
 # The cabinet stands on the floor; its scenes have no table in front of it.
@@ -65,3 +66,16 @@ def pull_direction(sim: Sim, cabinet: Cabinet) -> np.ndarray:
 def gripper_touches(sim: Sim, side: str, body: str) -> bool:
     body_id = sim.model.body(body).id
     return any(sim.geoms_touch(pad, body_id) for pad in sim.arms[side].pad_geoms)
+
+
+def pull_open(sim: Sim, options: CabinetOptions, drawer: str, distance: float) -> list[Waypoint]:
+    """The right arm's waypoints that open ``drawer`` by ``distance``: grasp its handle from the
+    front (turned ``approach_yaw``, tilted down for low handles), pull, let go, back off and
+    rise clear of the drawer front. Going home is the caller's."""
+    cabinet = options.cabinet
+    handle = sim.site_pos(cabinet.handle_site(drawer))
+    # Rise until the lower open finger is above the drawer front (top drawer: nothing above).
+    rise = cabinet.slot_height / 2 + sim.robot.arm.stroke / 2 + 0.04 if drawer != cabinet.drawers[-1] else 0.10
+    pitch = reach_pitch(handle[2], sim.robot.shoulder[2], low=options.min_pitch)
+    return pull_handle(handle, pull_direction(sim, cabinet), distance, rise=rise, pitch=pitch,
+                       yaw=options.approach_yaw, timing=options.timing)

@@ -11,9 +11,9 @@ from foam.sim.expert import Plan
 from foam.sim.handles import Sim
 from foam.sim.scenario import Scenario, TaskSpec
 from foam.sim.scenarios.cabinet import (CABINET_SCENE, DRAWERS, CabinetOptions, build_cabinet, drawer_opening,
-                                        gripper_touches, place_cabinet, pull_direction)
+                                        gripper_touches, place_cabinet, pull_open)
 from foam.sim.scene import SceneConfig
-from foam.sim.skills import OPEN, go_home, pull_handle, reach_pitch
+from foam.sim.skills import OPEN, go_home
 
 
 @dataclass(frozen=True)
@@ -45,12 +45,8 @@ def _progress(sim: Sim, task: TaskSpec, options: OpenDrawerOptions, scene: Scene
 
 
 def _plan(sim: Sim, task: TaskSpec, options: OpenDrawerOptions, scene: SceneConfig) -> Plan:
-    cabinet = options.cabinet
     home_pos, home_rot = sim.tcp_pose("right")
-    handle = sim.site_pos(cabinet.handle_site(task["drawer"]))
-    # Rise until the lower open finger is above the drawer front (top drawer: nothing above).
-    rise = cabinet.slot_height / 2 + sim.robot.arm.stroke / 2 + 0.04 if task["drawer"] != cabinet.drawers[-1] else 0.10
-    waypoints = pull_handle(handle, pull_direction(sim, cabinet), options.pull, rise=rise, pitch=reach_pitch(handle[2], sim.robot.shoulder[2], low=options.min_pitch), yaw=options.approach_yaw, timing=options.timing)
+    waypoints = pull_open(sim, options, task["drawer"], options.pull)
     waypoints += go_home(home_pos, home_rot, sim.arms["right"].home, OPEN, options.timing.home)
     return Plan({"right": waypoints})
 
