@@ -195,3 +195,51 @@ class StallingSource:
 
     def close(self) -> None:
         self.released.set()
+
+
+class FakeArm:
+    """A Robot of two joints and a gripper that records every command and whether it was
+    stopped; its tool sits at (q1, q2, 0.5) m. Cameras are any Camera objects."""
+
+    def __init__(self, cameras=None, hz: float = 50.0):
+        from foam.robot.base import JointLimits
+
+        self.name = "fake:arm"
+        self.control_hz = hz
+        self.camera_sources = cameras if cameras is not None else {"head": StaticCamera()}
+        self.cameras = tuple(self.camera_sources)
+        self.limits = JointLimits(names=("joint1", "joint2", "gripper"), low=(-1.0, -1.0, 0.0),
+                                  high=(1.0, 1.0, 1.0), max_speed=(100.0, 100.0, 100.0), grippers=(2,))
+        self.q = np.zeros(3)
+        self.commands: list[np.ndarray] = []
+        self.stopped = self.closed = False
+
+    def observe(self):
+        from foam.robot.base import Observation
+        from foam.robot.cameras import read_cameras
+
+        images, oldest = read_cameras(self.camera_sources)
+        return Observation(qpos=self.q.astype(np.float32), images=images, stamp=min(oldest, time.monotonic()))
+
+    def command(self, action) -> None:
+        assert not self.stopped, "commanded after stop()"
+        self.commands.append(np.array(action))
+        self.q = np.array(action)
+
+    def home(self) -> None:
+        self.q = np.zeros(3)
+
+    def stop(self) -> None:
+        self.stopped = True
+
+    def close(self) -> None:
+        self.closed = True
+        for camera in self.camera_sources.values():
+            camera.close()
+
+    def tool_positions(self, qpos):
+        return np.array([[qpos[0], qpos[1], 0.5]])
+
+    def episode_info(self):
+        return {"task": "fake", "scenario": "fake", "category": "others", "seed": 0, "sim": False,
+                "initial_state": np.zeros(3)}

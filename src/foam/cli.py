@@ -193,6 +193,31 @@ def cmd_eval(args: argparse.Namespace) -> None:
     print(json.dumps(evaluation.results) if args.json else evaluation.summary())
 
 
+def parse_box(text: str) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != 6:
+        raise argparse.ArgumentTypeError(f"box {text!r} is not x0,y0,z0,x1,y1,z1 in metres")
+    return (values[0], values[1], values[2]), (values[3], values[4], values[5])
+
+
+def cmd_deploy(args: argparse.Namespace) -> int:
+    from foam.robot.deploy import DeployConfig, deploy
+    from foam.robot.safety import SafetyConfig
+
+    safety = SafetyConfig(max_joint_speed=args.max_joint_speed, workspace=args.workspace,
+                          stale_after_s=args.stale_after, max_overruns=args.max_overruns)
+    config = DeployConfig(hz=args.hz, max_steps=args.max_steps, safety=safety,
+                          record=None if args.record is None else Path(args.record))
+    result = deploy(args.checkpoint, args.robot, instruction=args.instruction, config=config,
+                    goal_image=args.goal_image, goal=args.goal, cameras=args.camera, seed=args.seed,
+                    agg_range=args.agg_range, agg_lambda=args.agg_lambda, query_every=args.query_every)
+    print(json.dumps(result.to_dict()) if args.json else result.summary())
+    return {"max_steps": 0, "safety": 1, "signal": 130}[result.ending]
+
+
 def cmd_study_run(args: argparse.Namespace) -> None:
     from foam.study import run_study
 
@@ -338,6 +363,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_eval)
 
+    p = sub.add_parser("deploy", help="run a policy on a robot (sim:TASK, ur:HOST, xarm:HOST) with safety "
+                                      "limits; exit 1 on a safety stop, 130 on Ctrl-C")
+    p.add_argument("checkpoint", help="a training folder (uses checkpoints/last) or a checkpoint folder")
+    p.add_argument("--robot", required=True, help="sim:TASK, ur:HOST or xarm:HOST")
+    p.add_argument("--instruction", required=True)
+    goal = p.add_mutually_exclusive_group()
+    goal.add_argument("--goal-image", default=None, help="PNG/JPEG of the scene done")
+    goal.add_argument("--goal", default=None, help="generated:MODEL: imagine the goal from the first frame")
+    p.add_argument("--hz", type=float, default=30.0, help="control rate (default 30)")
+    p.add_argument("--max-steps", type=int, default=900, help="ticks of the episode (default 900)")
+    p.add_argument("--record", default=None, metavar="DIR", help="write the episode file here")
+    p.add_argument("--camera", action="append", default=[], metavar="NAME=SOURCE",
+                   help="a real arm's camera, repeatable: head=opencv:0, wrist=realsense:SERIAL")
+    p.add_argument("--seed", type=int, default=0, help="sim: the reset seed (foam eval's trial i: 10000000+i)")
+    p.add_argument("--max-joint-speed", type=float, default=1.0, help="rad/s cap of every joint (default 1.0)")
+    p.add_argument("--workspace", type=parse_box, default=None, metavar="x0,y0,z0,x1,y1,z1",
+                   help="box (m, robot base frame) the tool must stay in (default: off)")
+    p.add_argument("--stale-after", type=float, default=0.25, help="stop on observations older than this (s)")
+    p.add_argument("--max-overruns", type=int, default=5, help="stop after more overrunning ticks in a row")
+    p.add_argument("--agg-range", type=int, default=100, help="temporal aggregation range r")
+    p.add_argument("--agg-lambda", type=float, default=0.01, help="aggregation weight exp(-lambda*i)")
+    p.add_argument("--query-every", type=int, default=None,
+                   help="query the policy every N ticks (default: the checkpoint's)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_deploy)
+
     study = sub.add_parser("study", help="a whole experiment from one TOML file: record, train, evaluate, "
                                          "report; resumable").add_subparsers(dest="study_command", required=True)
     p = study.add_parser("run", help="run the study, or finish an interrupted one (finished stages are skipped)")
@@ -377,12 +428,13 @@ def main(argv: list[str] | None = None) -> int:
     started = time.time()
     from foam.data.record import RecordError
     from foam.errors import InputFileError
+    from foam.robot.base import RobotError
 
     try:
         status = args.func(args)
     # InputFileError (a damaged or wrong file: it names the file and the fix) is a ValueError;
     # OSError covers a full disk or a refused permission while writing.
-    except (InputFileError, UsageError, ValueError, OSError, RecordError, ImportError) as error:
+    except (InputFileError, UsageError, ValueError, OSError, RecordError, ImportError, RobotError) as error:
         print(f"foam {args.command}: error: {_one_line(error)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

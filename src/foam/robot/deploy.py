@@ -73,6 +73,7 @@ class DeployResult:
     robot: str
     steps: int
     stop_reason: str
+    ending: str  # "max_steps", "signal" or "safety"
     events: list[dict[str, Any]]
     hz: float
     lateness: np.ndarray
@@ -90,7 +91,8 @@ class DeployResult:
                 "work_p50_ms": 1e3 * float(np.percentile(self.work, 50))}
 
     def to_dict(self) -> dict[str, Any]:
-        return {"robot": self.robot, "steps": self.steps, "stop_reason": self.stop_reason, "hz": self.hz,
+        return {"robot": self.robot, "steps": self.steps, "stop_reason": self.stop_reason, "ending": self.ending,
+                "hz": self.hz,
                 "events": self.events, "timing": self.timing(),
                 "episode": None if self.episode is None else str(self.episode)}
 
@@ -161,7 +163,7 @@ class _Recorder:
         return write_episode(Path(folder) / f"deploy_{stamp}_{name}.hdf5", episode)
 
 
-def run_loop(robot: Robot, policy: Policy, config: DeployConfig, *, instruction: str = "",
+def run_loop(robot: Robot, policy: Policy, config: DeployConfig, *, instruction: str,
              extras: dict[str, Any] | None = None) -> DeployResult:
     """One episode of ``policy`` on ``robot`` (see the module docstring); never raises before
     the arm was told to stop and the episode was written."""
@@ -169,7 +171,7 @@ def run_loop(robot: Robot, policy: Policy, config: DeployConfig, *, instruction:
     safety = SafetyFilter(robot.limits, config.hz, config.safety, robot.tool_positions)
     recorder = _Recorder()
     lateness, work = [], []
-    stop_reason = f"max_steps ({config.max_steps})"
+    stop_reason, ending = f"max_steps ({config.max_steps})", "max_steps"
     error: BaseException | None = None
     with _Signals() as signals:
         try:
@@ -188,12 +190,13 @@ def run_loop(robot: Robot, policy: Policy, config: DeployConfig, *, instruction:
                 age = time.monotonic() - observation.stamp
                 if age > config.safety.stale_after_s:
                     stop_reason = f"stale observation ({age:.3f} s old, limit {config.safety.stale_after_s} s)"
+                    ending = "safety"
                     safety.event(step, "stale_observation", stop_reason)
                     break
                 try:
                     action = safety(policy(observation, step), step)
                 except SafetyStop as stop:
-                    stop_reason = f"safety: {stop}"
+                    stop_reason, ending = f"safety: {stop}", "safety"
                     break
                 robot.command(action)
                 recorder.add(observation, action, config.hz)
@@ -204,12 +207,13 @@ def run_loop(robot: Robot, policy: Policy, config: DeployConfig, *, instruction:
                 if overruns > config.safety.max_overruns:
                     stop_reason = (f"{overruns} ticks in a row overran the {1e3 * period:.1f} ms budget "
                                    f"(limit {config.safety.max_overruns})")
+                    ending = "safety"
                     safety.event(step, "overrun", stop_reason)
                     break
                 # After an overrun the next tick starts at once: late ticks never bunch up.
                 next_start = max(next_start + period, done)
             if signals.received:
-                stop_reason = f"signal {signals.received}"
+                stop_reason, ending = f"signal {signals.received}", "signal"
                 safety.event(len(recorder.action), "signal", f"{signals.received}: stopping the arm")
         except BaseException as caught:  # the arm stops and the episode is kept first
             error = caught
@@ -227,7 +231,7 @@ def run_loop(robot: Robot, policy: Policy, config: DeployConfig, *, instruction:
             episode = recorder.write(config.record, robot, instruction, config.hz, metadata)
     if error is not None:
         raise error
-    return DeployResult(robot=robot.name, steps=len(recorder.action), stop_reason=stop_reason,
+    return DeployResult(robot=robot.name, steps=len(recorder.action), stop_reason=stop_reason, ending=ending,
                         events=safety.events, hz=config.hz, lateness=np.array(lateness), work=np.array(work),
                         episode=episode)
 

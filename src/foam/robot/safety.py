@@ -91,6 +91,7 @@ class SafetyFilter:
         assert self._last is not None, "reset() first"
         action = np.asarray(action, np.float64)
         if action.shape != self.low.shape:
+            self.event(step, "bad_shape", f"action of shape {action.shape}")
             raise SafetyStop(f"action has shape {action.shape}, the robot takes {self.low.shape}")
         if not np.all(np.isfinite(action)):
             bad = np.flatnonzero(~np.isfinite(action)).tolist()
