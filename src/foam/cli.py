@@ -175,6 +175,7 @@ def cmd_train(args: argparse.Namespace) -> None:
                          eval_every=args.eval_every, seed=args.seed, val_fraction=args.val_fraction,
                          num_workers=args.num_workers, mixed_precision=args.mixed_precision, resume=args.resume,
                          wandb=args.wandb, cpu=args.cpu, keep_last=args.keep_last,
+                         goal_source=args.goal_source,
                          policy_overrides=parse_overrides(args.set))
     result = train(config)
     if result.process_index == 0:  # one report per DDP run
@@ -337,6 +338,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue OUT from checkpoints/last, exactly")
     p.add_argument("--wandb", action="store_true", help="also log to Weights & Biases (needs wandb)")
     p.add_argument("--cpu", action="store_true", help="train on the CPU even where a GPU is visible")
+    p.add_argument("--goal-source", default=None, metavar="generated:CKPT",
+                   help="train on goals imagined by a `foam imagine` checkpoint (VLM-FoAM) instead of "
+                        "the recorded last frames")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="change a PolicyConfig field of the preset (JSON value), repeatable: "
                         "--set image_shift=4 --set features.crop=[0.25,0.1,0.5,0.8]")
@@ -349,7 +353,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trials", type=int, default=50, help="rollouts per task")
     p.add_argument("--out", required=True)
     p.add_argument("--goal", default="oracle", choices=["oracle", "none", "recorded", "generated"])
-    p.add_argument("--goal-source", default=None, help="episode file or folder for --goal recorded")
+    p.add_argument("--goal-source", default=None,
+                   help="episode file or folder for --goal recorded; imagination checkpoint for --goal generated")
     p.add_argument("--max-steps", type=int, default=450)
     p.add_argument("--render-size", type=parse_size, default=None, help="HxW the camera renders at (default: the size the training episodes were recorded at)")
     p.add_argument("--agg-range", type=int, default=100, help="temporal aggregation range r")
@@ -405,6 +410,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", help="a study folder (study.toml and results/<policy>/results.json)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_study_report)
+
+    from foam.cli_imagine import add_imagine_parser
+
+    add_imagine_parser(sub, parse_size)
 
     p = sub.add_parser("demo", help="the small end-to-end job that `make demo` runs")
     p.add_argument("--out", default="demo_out", help="folder for everything the demo writes")

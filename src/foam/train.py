@@ -103,6 +103,9 @@ RUN_CONTROL_FIELDS = frozenset(
 PRIOR_PREFIX = "prior_"
 
 
+GENERATED_PREFIX = "generated:"
+
+
 class ResumeMismatchError(ValueError):
     """``resume=True`` with settings that differ from the run being resumed."""
 
@@ -146,6 +149,9 @@ class TrainConfig:
         wandb: also log to Weights & Biases (needs ``pip install wandb``).
         cpu: train on the CPU even where a GPU is visible.
         keep_last: keep only the newest this many step checkpoints (None = all of them).
+        goal_source: None trains on the recorded goal images; ``"generated:CKPT"`` on goals
+            imagined by that ``foam imagine`` checkpoint from each episode's first frame and
+            instruction (VLM-FoAM), generated once and cached beside the data.
         policy_overrides: PolicyConfig fields to change from the preset, e.g.
             ``{"d_model": 64, "features": {"chunk_size": 20}}``; shapes the data fixes
             (state and action sizes) come from the episodes.
@@ -176,6 +182,7 @@ class TrainConfig:
     wandb: bool = False
     cpu: bool = False
     keep_last: int | None = None
+    goal_source: str | None = None
     policy_overrides: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self):
@@ -211,6 +218,10 @@ class TrainConfig:
             raise ValueError("step_in_backward=True needs every gradient only once: it cannot "
                              "be combined with gradient_accumulation_steps > 1 or "
                              "grad_clip_norm; drop one of them")
+        if self.goal_source is not None and (not self.goal_source.startswith(GENERATED_PREFIX)
+                                             or len(self.goal_source) == len(GENERATED_PREFIX)):
+            raise ValueError(f"goal_source={self.goal_source!r} is invalid: give "
+                             f"{GENERATED_PREFIX}CKPT (an imagination checkpoint) or leave it out")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"val_fraction={self.val_fraction!r} is invalid: need 0 <= it < 1")
         self._check_overrides()
@@ -482,10 +493,17 @@ class _Run:
             if self.resume_from is None:
                 trained = sorted({read_info(p).instruction for p in train_files})
                 self.stats = self.stats.with_instructions(self.instruction_table.stack(trained))
+            goals = None
+            if config.goal_source is not None:
+                from foam.goal.imagine import ImaginedGoals
+
+                goals = ImaginedGoals(config.goal_source.removeprefix(GENERATED_PREFIX))
+                goals.prepare(files)
             options = dict(chunk_size=features.chunk_size, image_size=features.image_size,
                            instruction_embeddings=self.instruction_table, cameras=features.cameras,
                            task_names=info.tasks, cache_dir=default_cache_dir(files),
-                           crop=features.crop, start_tolerance=self.policy_config.start_tolerance)
+                           crop=features.crop, start_tolerance=self.policy_config.start_tolerance,
+                           goal_source=goals)
             self.train_set = EpisodeDataset(train_files, **options)
             self.val_set = EpisodeDataset(val_files, **options) if val_files else None
 

@@ -57,6 +57,15 @@ CROPPED_CAMERA = GOAL_CAMERA
 _RESIZE_BATCH = 32
 
 
+class GoalSource(Protocol):
+    """Goal images other than the recorded ones: ``source(episode_path)`` is the (H, W, 3)
+    uint8 goal of that episode (any size); ``key`` names the source in cache file names."""
+
+    key: str
+
+    def __call__(self, episode: Path) -> np.ndarray: ...
+
+
 class InstructionEmbeddings(Protocol):
     """Anything that maps an instruction to its (384,) embedding, e.g. an InstructionTable."""
 
@@ -152,22 +161,24 @@ def load_or_build_frame_cache(
     cache_dir: str | Path,
     in_memory: bool | None = None,
     crop: Crop | None = None,
+    goal_source: GoalSource | None = None,
 ) -> FrameCache:
     """The resized (and cropped, see :func:`resize_frames`) frames of ``files``, built on first
-    use; ``in_memory=None`` decides by free RAM."""
+    use; ``in_memory=None`` decides by free RAM. ``goal_source`` replaces the recorded goal
+    images (e.g. imagined ones, ``foam.goal.imagine.ImaginedGoals``)."""
     cache_dir = Path(cache_dir)
-    key = _cache_key(files, cameras, image_size, crop)
+    key = _cache_key(files, cameras, image_size, crop, goal_source)
     height, width = image_size
     frames_path = cache_dir / f"frames-{height}x{width}-{key}.npy"
     goals_path = cache_dir / f"goals-{height}x{width}-{key}.npy"
     if not (frames_path.exists() and goals_path.exists()):
-        _build_frame_cache(files, cameras, image_size, frames_path, goals_path, crop)
+        _build_frame_cache(files, cameras, image_size, frames_path, goals_path, crop, goal_source)
     try:
         frames = np.load(frames_path, mmap_mode="r")
         goals = np.load(goals_path, mmap_mode="r")
     except (OSError, ValueError, EOFError) as error:  # a cache cut short (full disk, copy): rebuild
         logger.warning("frame cache %s is damaged (%s); rebuilding it", frames_path.parent, error)
-        _build_frame_cache(files, cameras, image_size, frames_path, goals_path, crop)
+        _build_frame_cache(files, cameras, image_size, frames_path, goals_path, crop, goal_source)
         frames = np.load(frames_path, mmap_mode="r")
         goals = np.load(goals_path, mmap_mode="r")
     if in_memory is None:
@@ -178,10 +189,12 @@ def load_or_build_frame_cache(
 
 
 def _cache_key(files: Sequence[str | Path], cameras: Sequence[str], image_size: tuple[int, int],
-               crop: Crop | None = None) -> str:
+               crop: Crop | None = None, goal_source: GoalSource | None = None) -> str:
     spec = [files_fingerprint(files), list(cameras), list(image_size), RESIZE_VERSION]
     if crop is not None:  # uncropped caches keep the keys they had before crops existed
         spec.append(list(crop))
+    if goal_source is not None:
+        spec.append(["goals", goal_source.key])
     spec = json.dumps(spec)
     return hashlib.sha256(spec.encode()).hexdigest()[:16]
 
@@ -193,6 +206,7 @@ def _build_frame_cache(
     frames_path: Path,
     goals_path: Path,
     crop: Crop | None = None,
+    goal_source: GoalSource | None = None,
 ) -> None:
     from tqdm import tqdm
 
@@ -216,7 +230,8 @@ def _build_frame_cache(
                     frames[position : position + len(batch), camera_index] = camera_view(
                         batch, camera, image_size, crop)
                     position += len(batch)
-            goal = read_episode(info.path, load_images=False).goal_image
+            goal = (goal_source(info.path) if goal_source is not None
+                    else read_episode(info.path, load_images=False).goal_image)
             goals[episode_index] = camera_view(goal[None], GOAL_CAMERA, image_size, crop)[0]
             start += info.length
         frames.flush()
@@ -258,6 +273,7 @@ class EpisodeDataset(Dataset):
         in_memory: bool | None = None,
         crop: Crop | None = None,
         start_tolerance: float = 0.0,
+        goal_source: GoalSource | None = None,
     ) -> None:
         if chunk_size < 1:
             raise ValueError(f"chunk_size is {chunk_size}, expected >= 1")
@@ -298,7 +314,7 @@ class EpisodeDataset(Dataset):
         )
         self._cache = load_or_build_frame_cache(
             self.files, self.cameras, self.image_size, cache_dir or default_cache_dir(self.files), in_memory,
-            self.crop,
+            self.crop, goal_source,
         )
 
     def __len__(self) -> int:

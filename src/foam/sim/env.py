@@ -138,6 +138,10 @@ class FoamEnv(gym.Env):
         camera = self.cameras[0] if self.cameras else "head"
         return self._render_camera(camera)
 
+    def render_camera(self, camera: str) -> np.ndarray:
+        """The current (H, W, 3) uint8 frame of any camera of the scene, observed or not."""
+        return self._render_camera(camera)
+
     def close(self) -> None:
         if self._renderer is not None:
             self._renderer.close()
