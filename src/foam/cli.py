@@ -128,6 +128,16 @@ def cmd_data_export(args: argparse.Namespace) -> None:
     print(f"wrote {result.root} ({result.episodes} episodes, {result.frames} frames, {result.tasks} tasks)")
 
 
+def cmd_data_import(args: argparse.Namespace) -> None:
+    from foam.data.import_lerobot import import_lerobot, parse_cameras
+
+    result = import_lerobot(args.src, args.out, state_key=args.state_key, action_key=args.action_key,
+                            velocity_key=args.velocity_key,
+                            cameras=None if args.cameras is None else parse_cameras(args.cameras),
+                            codec=args.codec, overwrite=args.overwrite)
+    print(result.summary())
+
+
 def cmd_policy_info(args: argparse.Namespace) -> None:
     from foam.policy import policy_info
 
@@ -285,8 +295,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_record)
 
-    data = sub.add_parser("data", help="episode files: check, view, export").add_subparsers(dest="data_command",
-                                                                                          required=True)
+    data = sub.add_parser("data", help="episode files: check, view, export, import").add_subparsers(
+        dest="data_command", required=True)
     p = data.add_parser("check", help="validate every episode file; exit 1 naming each bad file")
     p.add_argument("dir")
     p.add_argument("--deep", action="store_true", help="also read every frame (checksums)")
@@ -302,6 +312,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vcodec", default="h264", choices=["h264", "libsvtav1"])
     p.add_argument("--overwrite", action="store_true")
     p.set_defaults(func=cmd_data_export)
+    p = data.add_parser("import-lerobot", help="read a LeRobotDataset v3 folder into episode files")
+    p.add_argument("src", help="the LeRobot dataset folder (meta/info.json, data/, videos/)")
+    p.add_argument("out", help="folder for the .hdf5 episodes")
+    p.add_argument("--state-key", default="observation.state", help="the feature that becomes qpos")
+    p.add_argument("--action-key", default="action", help="the feature that becomes the action")
+    p.add_argument("--velocity-key", default=None,
+                   help="the feature that becomes qvel (default: observation.velocity, else finite differences)")
+    p.add_argument("--cameras", default=None, metavar="KEY[=NAME],...",
+                   help="video features to take, renamed: top=head,wrist (default: all; one must be head)")
+    p.add_argument("--codec", default="zstd", choices=["zstd", "gzip"])
+    p.add_argument("--overwrite", action="store_true")
+    p.set_defaults(func=cmd_data_import)
 
     p = sub.add_parser("policy-info", help="build a policy without data and print its parameter counts")
     p.add_argument("policy", help="foam, foam_no_fa, gimg_act, mt_act or baku")

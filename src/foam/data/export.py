@@ -34,10 +34,9 @@ from typing import Any, Literal
 import numpy as np
 
 from foam.data.episode import (
-    STATE_DIM,
-    STATE_NAMES,
     EpisodeError,
     check_consistent,
+    column_names,
     episode_files,
     iter_frames,
     read_episode,
@@ -149,6 +148,8 @@ class _Exporter:
         first = read_info(self.files[0])
         self.fps = first.fps
         self.image_size = first.image_size
+        self.widths = {"observation.state": first.state_dim, "observation.velocity": first.state_dim,
+                       "action": first.action_dim}
         self.video_keys = {camera: f"observation.images.{camera}" for camera in first.cameras}
         self.tasks: dict[str, int] = {}
         self.frames = 0
@@ -184,6 +185,7 @@ class _Exporter:
                         "foam/scenario": episode.scenario,
                         "foam/category": episode.category,
                         "foam/seed": episode.seed,
+                        "foam/sim": episode.sim,
                         "foam/initial_state": episode.initial_state.tolist(),
                     }
                 )
@@ -204,7 +206,7 @@ class _Exporter:
 
         steps = np.arange(episode.length, dtype=np.int64)
         columns: dict[str, Any] = {
-            feature: pa.FixedSizeListArray.from_arrays(getattr(episode, name).reshape(-1), STATE_DIM)
+            feature: pa.FixedSizeListArray.from_arrays(getattr(episode, name).reshape(-1), self.widths[feature])
             for feature, name in _VECTOR_FEATURES.items()
         }
         columns.update(
@@ -222,8 +224,8 @@ class _Exporter:
         height, width = self.image_size
         _, codec_name, _ = _ENCODERS[self.vcodec]
         features: dict[str, Any] = {
-            feature: {"dtype": "float32", "shape": [STATE_DIM], "names": list(STATE_NAMES)}
-            for feature in _VECTOR_FEATURES
+            feature: {"dtype": "float32", "shape": [size], "names": list(column_names(size))}
+            for feature, size in self.widths.items()
         }
         video_info = {
             "video.height": height,
