@@ -243,3 +243,33 @@ class FakeArm:
     def episode_info(self):
         return {"task": "fake", "scenario": "fake", "category": "others", "seed": 0, "sim": False,
                 "initial_state": np.zeros(3)}
+
+
+def install_cv2(monkeypatch, size=(4, 5)) -> list:
+    """A fake ``cv2`` whose VideoCapture streams pure-blue BGR frames (a few ms apart) and
+    logs its calls; returns the log."""
+    calls: list = []
+
+    class VideoCapture:
+        def __init__(self, device):
+            calls.append(("VideoCapture", device))
+
+        def isOpened(self):
+            return True
+
+        def set(self, prop, value):
+            calls.append(("set", prop, value))
+
+        def read(self):
+            time.sleep(0.002)
+            frame = np.zeros((*size, 3), np.uint8)
+            frame[..., 0] = 255  # blue, in OpenCV's BGR order
+            return True, frame
+
+        def release(self):
+            calls.append(("release",))
+
+    cv2 = types.SimpleNamespace(VideoCapture=VideoCapture, CAP_PROP_FRAME_HEIGHT=4, CAP_PROP_FRAME_WIDTH=3,
+                                CAP_PROP_FPS=5, COLOR_BGR2RGB=4, cvtColor=lambda frame, code: frame[..., ::-1])
+    monkeypatch.setitem(__import__("sys").modules, "cv2", cv2)
+    return calls

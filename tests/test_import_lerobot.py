@@ -107,17 +107,25 @@ def test_the_cli_imports_and_refuses_to_overwrite(arm_data, tmp_path, capsys):
     assert not (tmp_path / "x").exists()
 
 
-def test_a_7_plus_1_dof_two_camera_dataset_trains_unchanged(arm_data, tmp_path):
+@pytest.fixture(scope="module")
+def arm_run(arm_data, tmp_path_factory):
+    """The imported 7+1-DoF two-camera dataset trained 3 steps at the cpu preset, unchanged path."""
     _, lerobot = arm_data
-    data = import_lerobot(lerobot, tmp_path / "data").root
+    folder = tmp_path_factory.mktemp("arm_run")
+    data = import_lerobot(lerobot, folder / "data").root
     rng = np.random.default_rng(1)
     table = InstructionTable({text: v / np.linalg.norm(v) for text, v in
                               zip(INSTRUCTIONS, rng.normal(size=(2, EMBEDDING_DIM)).astype(np.float32))})
     overrides = tiny_overrides("foam")
     overrides["features"] = {**overrides["features"], "cameras": ["head", "wrist"]}
-    result = train(TrainConfig(policy="foam", data=str(data), out=str(tmp_path / "run"), preset="cpu", steps=3,
+    result = train(TrainConfig(policy="foam", data=str(data), out=str(folder / "run"), preset="cpu", steps=3,
                                batch_size=4, log_every=1, save_every=3, eval_every=3, val_fraction=0.0,
                                num_workers=0, policy_overrides=overrides), instruction_table=table)
+    return result, table
+
+
+def test_a_7_plus_1_dof_two_camera_dataset_trains_unchanged(arm_run):
+    result, table = arm_run
     assert np.isfinite(result.train["loss"])
     policy = FoamPolicy.from_pretrained(result.checkpoint)
     features = policy.config.features
@@ -126,3 +134,29 @@ def test_a_7_plus_1_dof_two_camera_dataset_trains_unchanged(arm_data, tmp_path):
              "goal_image": torch.rand(1, 3, *features.image_size),
              "instruction_embedding": torch.from_numpy(table[INSTRUCTIONS[0]])[None]}
     assert policy.eval().predict_chunk(batch).shape == (1, features.chunk_size, 8)
+
+
+def test_the_trained_policy_deploys_on_a_fake_xarm_with_two_opencv_cameras(arm_run, monkeypatch, tmp_path, capsys):
+    """From a LeRobot dataset to a deployed policy: the SDK and the cameras are fakes."""
+    import imageio.v3 as iio
+    from robot_fakes import install_cv2, install_xarm
+
+    result, _ = arm_run
+    api = install_xarm(monkeypatch)
+    install_cv2(monkeypatch, size=SIZE)
+    iio.imwrite(tmp_path / "goal.png", np.full((*SIZE, 3), 90, np.uint8))
+    code = main(["deploy", result.out, "--robot", "xarm:10.0.0.9", "--instruction", INSTRUCTIONS[0],
+                 "--goal-image", str(tmp_path / "goal.png"), "--camera", "head=opencv:0", "--camera", "wrist=opencv:1",
+                 "--hz", "20", "--max-steps", "6", "--max-overruns", "100", "--record", str(tmp_path / "out"),
+                 "--json"])
+    report = json.loads(capsys.readouterr().out)
+    assert code == 0 and report["ending"] == "max_steps" and report["steps"] == 6
+    sent = np.array([call[1] for call in api.instances[0].log if call[0] == "set_servo_angle_j"])
+    assert sent.shape == (6, 7)
+    start = np.array([0.0, 0.1, 0.0, 1.0, 0.0, 1.0, 0.0])  # the fake arm's posture
+    steps = np.abs(np.diff(np.vstack([start, sent]), axis=0))
+    assert steps.max() <= 1.0 / 20 + 1e-6  # 1 rad/s at 20 Hz, whatever the policy asked
+    episode = read_episode(report["episode"])
+    assert (episode.qpos.shape, episode.cameras, episode.sim) == ((6, 8), ("head", "wrist"), False)
+    assert episode.images["head"][0, 0, 0].tolist() == [0, 0, 255]  # the fake camera's blue, as RGB
+    assert ("disconnect",) in api.instances[0].log and ("set_state", 4) in api.instances[0].log

@@ -10,7 +10,7 @@ import types
 
 import numpy as np
 import pytest
-from robot_fakes import StallingSource, StaticCamera, install_ur, install_xarm
+from robot_fakes import StallingSource, StaticCamera, install_cv2, install_ur, install_xarm
 
 from foam.data.episode import read_episode
 from foam.robot import Robot, RobotError, SafetyConfig
@@ -174,31 +174,9 @@ def test_threaded_camera_without_a_first_frame_is_an_error():
 
 
 def test_opencv_source_opens_the_device_and_returns_rgb(monkeypatch):
-    calls = []
-
-    class Capture:
-        def __init__(self, device):
-            calls.append(("VideoCapture", device))
-
-        def isOpened(self):
-            return True
-
-        def set(self, prop, value):
-            calls.append(("set", prop, value))
-
-        def read(self):
-            frame = np.zeros((4, 5, 3), np.uint8)
-            frame[..., 0] = 255  # blue in OpenCV's BGR
-            return True, frame
-
-        def release(self):
-            calls.append(("release",))
-
-    cv2 = types.SimpleNamespace(VideoCapture=Capture, CAP_PROP_FRAME_HEIGHT=4, CAP_PROP_FRAME_WIDTH=3,
-                                CAP_PROP_FPS=5, COLOR_BGR2RGB=4, cvtColor=lambda frame, code: frame[..., ::-1])
-    monkeypatch.setitem(sys.modules, "cv2", cv2)
+    calls = install_cv2(monkeypatch)
     source = OpenCVSource(2, size=(480, 640), fps=30)
-    assert source.grab()[0, 0].tolist() == [0, 0, 255]
+    assert source.grab()[0, 0].tolist() == [0, 0, 255]  # blue, now in RGB order
     source.close()
     assert calls == [("VideoCapture", 2), ("set", 4, 480), ("set", 3, 640), ("set", 5, 30), ("release",)]
 

@@ -221,7 +221,7 @@ def cmd_deploy(args: argparse.Namespace) -> int:
     safety = SafetyConfig(max_joint_speed=args.max_joint_speed, workspace=args.workspace,
                           stale_after_s=args.stale_after, max_overruns=args.max_overruns)
     config = DeployConfig(hz=args.hz, max_steps=args.max_steps, safety=safety,
-                          record=None if args.record is None else Path(args.record))
+                          record=None if args.record is None else Path(args.record), home_first=args.home)
     result = deploy(args.checkpoint, args.robot, instruction=args.instruction, config=config,
                     goal_image=args.goal_image, goal=args.goal, cameras=args.camera, seed=args.seed,
                     agg_range=args.agg_range, agg_lambda=args.agg_lambda, query_every=args.query_every)
@@ -401,6 +401,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hz", type=float, default=30.0, help="control rate (default 30)")
     p.add_argument("--max-steps", type=int, default=900, help="ticks of the episode (default 900)")
     p.add_argument("--record", default=None, metavar="DIR", help="write the episode file here")
+    p.add_argument("--home", action="store_true", help="move the robot home (slowly, planned) before starting")
     p.add_argument("--camera", action="append", default=[], metavar="NAME=SOURCE",
                    help="a real arm's camera, repeatable: head=opencv:0, wrist=realsense:SERIAL")
     p.add_argument("--seed", type=int, default=0, help="sim: the reset seed (foam eval's trial i: 10000000+i)")

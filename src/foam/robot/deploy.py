@@ -53,12 +53,14 @@ class DeployConfig:
         max_steps: ticks of one episode.
         safety: the safety settings (``foam.robot.safety``).
         record: folder for the episode file (None: not recorded).
+        home_first: move the robot home (its slow planned motion) before the episode starts.
     """
 
     hz: float = 30.0
     max_steps: int = 900
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     record: Path | None = None
+    home_first: bool = False
 
     def __post_init__(self) -> None:
         if not self.hz > 0 or self.max_steps < 1:
@@ -326,6 +328,8 @@ def deploy(checkpoint: str | Path, robot: str | Robot, *, instruction: str, conf
                            image_size=runner.render_size, seed=seed, max_steps=config.max_steps)
     try:
         _check_robot(robot, features)
+        if config.home_first:
+            robot.home()
         goal_frame = _goal_frame(runner, robot, instruction, goal_image, goal, seed)
         inputs = runner.episode_inputs(instruction, goal_frame)
         runner.aggregator.reset()
@@ -337,7 +341,8 @@ def deploy(checkpoint: str | Path, robot: str | Robot, *, instruction: str, conf
                 aggregator.add(runner.predict(view, inputs), step)
             return aggregator.action(step)
 
-        extras = {"deploy_checkpoint": str(checkpoint), "deploy_goal": str(goal or goal_image or "none")}
+        goal_name = goal or ("an image array" if isinstance(goal_image, np.ndarray) else str(goal_image or "none"))
+        extras = {"deploy_checkpoint": str(checkpoint), "deploy_goal": goal_name}
         return run_loop(robot, act, config, instruction=instruction, extras=extras)
     finally:
         robot.close()
