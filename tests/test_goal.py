@@ -116,9 +116,11 @@ def test_recorded_goal_needs_episodes(tmp_path):
         make_goal_provider("recorded")
 
 
-def test_generated_goal_is_not_available_yet():
-    with pytest.raises(GoalUnavailableError, match=r"goal imagination is not available yet \(see foam imagine\)"):
+def test_generated_goal_needs_an_imagination_checkpoint(tmp_path):
+    with pytest.raises(ValueError, match="needs --goal-source: an imagination checkpoint"):
         make_goal_provider("generated")
+    with pytest.raises(ValueError, match="is not an imagination checkpoint folder"):
+        make_goal_provider("generated", tmp_path)
 
 
 def test_generated_goal_delegates_to_the_imagine_module(monkeypatch):

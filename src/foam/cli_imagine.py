@@ -13,7 +13,10 @@ def cmd_imagine_train(args: argparse.Namespace) -> None:
     from foam.goal.imagine.training import train_imagination
 
     settings = {"kind": args.kind, "space": args.space, "batch_size": args.batch_size, "lr": args.lr,
-                "vae_steps": args.vae_steps, "seed": args.seed, "pretrained": args.from_pretrained}
+                "vae_steps": args.vae_steps, "seed": args.seed, "pretrained": args.from_pretrained,
+                "mixed_precision": args.mixed_precision}
+    if args.vae_channels is not None:
+        settings["vae_channels"] = tuple(int(c) for c in args.vae_channels.split(","))
     if args.size is not None:
         settings["image_size"] = args.size
     if args.channels is not None:
@@ -35,7 +38,8 @@ def cmd_imagine_generate(args: argparse.Namespace) -> None:
 
     model = load_imaginer(resolve_checkpoint(args.checkpoint))
     image = read_image(args.image)
-    goal = model.generate(image[None], [args.instruction], [args.seed], args.steps)[0]
+    goal = model.generate(image[None], [args.instruction], [args.seed], args.steps,
+                          args.image_guidance, args.text_guidance)[0]
     if args.full_size:
         from foam.data.dataset import resize_frames
 
@@ -58,7 +62,9 @@ def cmd_imagine_batch(args: argparse.Namespace) -> None:
 def cmd_imagine_eval(args: argparse.Namespace) -> None:
     from foam.goal.imagine.metrics import evaluate_imagination
 
-    report = evaluate_imagination(args.checkpoint, args.data, steps=args.steps, grid=args.grid)
+    report = evaluate_imagination(args.checkpoint, args.data, steps=args.steps, grid=args.grid,
+                                  image_guidance=args.image_guidance, text_guidance=args.text_guidance,
+                                  grid_rows=args.grid_rows)
     if args.json:
         print(json.dumps(report))
         return
@@ -86,7 +92,10 @@ def add_imagine_parser(sub, parse_size) -> None:
     p.add_argument("--space", default="latent", choices=["latent", "pixel"])
     p.add_argument("--size", type=parse_size, default=None, help="HxW of the model (default 96x128)")
     p.add_argument("--channels", default=None, help="UNet widths, e.g. 64,128,128")
-    p.add_argument("--vae-steps", type=int, default=600)
+    p.add_argument("--vae-steps", type=int, default=400)
+    p.add_argument("--vae-channels", default=None, help="VAE widths, e.g. 16,32,64 (two halvings: 4x smaller latents)")
+    p.add_argument("--mixed-precision", default="no", choices=["no", "bf16"],
+                   help="bf16 autocast for training (about 2x faster on AMX CPUs)")
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--seed", type=int, default=0)
@@ -104,6 +113,8 @@ def add_imagine_parser(sub, parse_size) -> None:
     p.add_argument("--steps", type=int, default=None, help="sampling steps (default: the model's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--full-size", action="store_true", help="resize the goal to the input's size")
+    p.add_argument("--image-guidance", type=float, default=None, help="override the model's image guidance")
+    p.add_argument("--text-guidance", type=float, default=None, help="override the model's text guidance")
     p.set_defaults(func=cmd_imagine_generate)
 
     p = imagine.add_parser("batch", help="imagine the goal of every episode of a folder (cached "
@@ -118,5 +129,8 @@ def add_imagine_parser(sub, parse_size) -> None:
     p.add_argument("--data", nargs="+", required=True)
     p.add_argument("--steps", type=int, default=None, help="sampling steps (default: the model's)")
     p.add_argument("--grid", default=None, help="also write a (first, imagined, true) PNG grid here")
+    p.add_argument("--grid-rows", type=int, default=6)
+    p.add_argument("--image-guidance", type=float, default=None, help="override the model's image guidance")
+    p.add_argument("--text-guidance", type=float, default=None, help="override the model's text guidance")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_imagine_eval)

@@ -12,9 +12,10 @@ resized its goal frames.
 - ``none``: no goal image (language-only policies).
 - ``recorded``: the goal image of a recorded episode of the same task (another initial
   layout, so it shows the task done, not this scene's exact outcome).
-- ``generated``: goal imagination (``foam imagine``), which plugs in through
-  ``foam.goal.imagine.load_provider(model)``; until that module exists it raises
-  :class:`GoalUnavailableError`.
+- ``generated``: goal imagination (``foam imagine``): a model imagines the goal from the
+  episode's first frame and instruction; it plugs in through
+  ``foam.goal.imagine.load_provider(model)`` (:class:`GoalUnavailableError` where that module
+  is missing).
 
 Providers are picklable (caches and envs are dropped), so each evaluation worker gets its own.
 """
@@ -304,7 +305,9 @@ class GeneratedGoal(GoalProvider):
         self.__init__(**state)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"name": self.name, "model": None if self.model is None else str(self.model)}
+        """The imagination provider's own record (it names the resolved checkpoint)."""
+        return {"model": None if self.model is None else str(self.model),
+                **self._provider.to_dict(), "name": self.name}
 
     def check(self, tasks: Iterable[str]) -> None:
         self._provider.check(tasks)

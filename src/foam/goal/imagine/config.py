@@ -11,6 +11,7 @@ from typing import Any
 KINDS = ("diffusion", "regression")
 SPACES = ("latent", "pixel")
 PREDICTIONS = ("epsilon", "v_prediction")
+MIXED_PRECISIONS = ("no", "bf16")
 
 
 @dataclass(frozen=True)
@@ -26,6 +27,9 @@ class ImagineConfig:
     4x smaller latents; ``pixel`` runs the UNet on the frames themselves. ``image_size`` is the
     whole head frame (the policy crops after, exactly as it crops recorded goals).
 
+    ``mixed_precision``: ``bf16`` autocasts training's forward passes (2.1-2.3x faster on this
+    CPU's AMX units for the VAE and the UNet); generation always runs in fp32.
+
     ``pretrained``: a full InstructPix2Pix checkpoint (``timbrooks/instruct-pix2pix`` layout, a
     Hub id or a folder): its UNet, VAE, CLIP text encoder and scheduler are fine-tuned instead,
     and the small-model fields (channels, VAE, MiniLM conditioning) are not used.
@@ -36,9 +40,9 @@ class ImagineConfig:
     image_size: tuple[int, int] = (96, 128)
     channels: tuple[int, ...] = (64, 128, 128)
     attention_levels: int = 1
-    vae_channels: tuple[int, ...] = (32, 64, 64)
+    vae_channels: tuple[int, ...] = (16, 32, 64)
     latent_channels: int = 4
-    vae_steps: int = 600
+    vae_steps: int = 400
     vae_kl_weight: float = 1e-6
     vae_lr: float = 1e-3
     train_timesteps: int = 1000
@@ -49,13 +53,15 @@ class ImagineConfig:
     conditioning_dropout: float = 0.05
     lr: float = 3e-4
     batch_size: int = 16
+    mixed_precision: str = "no"
     holdout_fraction: float = 0.125
     seed: int = 0
     pretrained: str | None = None
 
     def __post_init__(self) -> None:
         for name, value, allowed in (("kind", self.kind, KINDS), ("space", self.space, SPACES),
-                                     ("prediction", self.prediction, PREDICTIONS)):
+                                     ("prediction", self.prediction, PREDICTIONS),
+                                     ("mixed_precision", self.mixed_precision, MIXED_PRECISIONS)):
             if value not in allowed:
                 raise ValueError(f"imagine config: {name}={value!r}; choose one of {', '.join(allowed)}")
         object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))

@@ -87,6 +87,7 @@ def _score(guesses: np.ndarray, truth: np.ndarray, siblings: Sequence[np.ndarray
 
 
 def evaluate_imagination(checkpoint: str | Path, data: Sequence[str | Path], *, steps: int | None = None,
+                         image_guidance: float | None = None, text_guidance: float | None = None,
                          grid: str | Path | None = None, grid_rows: int = 6) -> dict[str, Any]:
     """Scores of the model and the two baselines on the episodes of ``data`` the checkpoint did
     not train on (its ``split.json``); ``grid`` also writes a (first, imagined, true) PNG."""
@@ -112,7 +113,8 @@ def evaluate_imagination(checkpoint: str | Path, data: Sequence[str | Path], *, 
                                if pairs.tasks[j] != pairs.tasks[i]]] for i in held]
     truth = pairs.targets[held]
     imagined = model.generate(pairs.sources[held], [pairs.instructions[i] for i in held],
-                              [generation_seed(pairs.instructions[i], pairs.seeds[i]) for i in held], steps)
+                              [generation_seed(pairs.instructions[i], pairs.seeds[i]) for i in held], steps,
+                              image_guidance, text_guidance)
     task_means = {}
     for task in {pairs.tasks[i] for i in held}:
         members = [i for i, name in enumerate(pairs.names) if name in trained and pairs.tasks[i] == task]
@@ -124,6 +126,8 @@ def evaluate_imagination(checkpoint: str | Path, data: Sequence[str | Path], *, 
     report: dict[str, Any] = {"checkpoint": str(checkpoint), "held_out": len(held),
                               "image_size": list(model.config.image_size),
                               "sample_steps": steps or model.config.sample_steps,
+                              "image_guidance": image_guidance or model.config.image_guidance,
+                              "text_guidance": text_guidance or model.config.text_guidance,
                               "feature_space": f"RGB area-averaged to {FEATURE_SIZE[0]}x{FEATURE_SIZE[1]}, L2",
                               "methods": {}, "per_scenario": {}}
     for name, guesses in methods.items():
@@ -139,8 +143,14 @@ def evaluate_imagination(checkpoint: str | Path, data: Sequence[str | Path], *, 
                 for k in rows if len(siblings[k])]
         report["per_scenario"][scenario]["sibling_goal_distance"] = float(np.mean(gaps)) if gaps else None
     if grid is not None:
-        write_grid(grid, pairs.sources[held][:grid_rows], imagined[:grid_rows], truth[:grid_rows],
-                   [pairs.instructions[i] for i in held][:grid_rows])
+        # One row per task in turn, so every task of the data shows.
+        by_task: dict[str, list[int]] = {}
+        for k, i in enumerate(held):
+            by_task.setdefault(pairs.tasks[i], []).append(k)
+        rows = [k for group in zip(*by_task.values()) for k in group] if by_task else []
+        rows = (rows + [k for k in range(len(held)) if k not in rows])[:grid_rows]
+        write_grid(grid, pairs.sources[held][rows], imagined[rows], truth[rows],
+                   [pairs.instructions[held[k]] for k in rows])
         report["grid"] = str(grid)
     return report
 

@@ -131,9 +131,9 @@ class SmallImaginer(torch.nn.Module):
     def vae_loss(self, pixels: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, dict]:
         posterior = self.vae.encode(pixels).latent_dist
         sample = posterior.mean + posterior.std * torch.randn(posterior.mean.shape, generator=generator)
-        reconstruction = self.vae.decode(sample).sample
+        reconstruction = self.vae.decode(sample).sample.float()
         l1 = F.l1_loss(reconstruction, pixels)
-        kl = posterior.kl().mean() / pixels[0].numel()
+        kl = posterior.kl().float().mean() / pixels[0].numel()
         return l1 + self.config.vae_kl_weight * kl, {"l1": l1.item(), "kl": kl.item()}
 
     @torch.no_grad()
@@ -153,21 +153,23 @@ class SmallImaginer(torch.nn.Module):
              generator: torch.Generator) -> torch.Tensor:
         if self.config.kind == "regression":
             timesteps = torch.zeros(len(sources), dtype=torch.long)
-            return F.l1_loss(self._unet(sources, timesteps, text), targets)
+            return F.l1_loss(self._unet(sources, timesteps, text).float(), targets)
         sources, text = drop_conditioning(sources, text, torch.zeros_like(text[:1]),
                                           self.config.conditioning_dropout, generator)
         noise = torch.randn(targets.shape, generator=generator)
         timesteps = torch.randint(0, self.config.train_timesteps, (len(targets),), generator=generator)
         noisy = self.scheduler.add_noise(targets, noise, timesteps)
-        prediction = self._unet(torch.cat([noisy, sources], 1), timesteps, text)
+        prediction = self._unet(torch.cat([noisy, sources], 1), timesteps, text).float()
         wanted = noise if self.config.prediction == "epsilon" else \
             self.scheduler.get_velocity(targets, noise, timesteps)
         return F.mse_loss(prediction, wanted)
 
     @torch.no_grad()
     def generate(self, images: np.ndarray, instructions: Sequence[str], seeds: Sequence[int],
-                 steps: int | None = None) -> np.ndarray:
-        """Imagined goals, uint8 (N, H, W, 3) at the model's size; ``seeds`` one per image."""
+                 steps: int | None = None, image_guidance: float | None = None,
+                 text_guidance: float | None = None) -> np.ndarray:
+        """Imagined goals, uint8 (N, H, W, 3) at the model's size; ``seeds`` one per image;
+        sampling steps and guidance scales default to the config's."""
         from diffusers import DDIMScheduler
 
         from foam.data.dataset import resize_frames
@@ -186,7 +188,8 @@ class SmallImaginer(torch.nn.Module):
         for t in scheduler.timesteps:
             inputs = torch.cat([torch.cat([latents] * 3), conditions], 1)
             full, image_only, none = self._unet(inputs, t.expand(len(inputs)), contexts).chunk(3)
-            noise = _guided(full, image_only, none, self.config.image_guidance, self.config.text_guidance)
+            noise = _guided(full, image_only, none, image_guidance or self.config.image_guidance,
+                            text_guidance or self.config.text_guidance)
             latents = scheduler.step(noise, t, latents).prev_sample
         return self.decode(latents)
 
@@ -263,14 +266,15 @@ class PretrainedImaginer(torch.nn.Module):
         timesteps = torch.randint(0, self.scheduler.config.num_train_timesteps, (len(targets),),
                                   generator=generator)
         noisy = self.scheduler.add_noise(targets, noise, timesteps)
-        prediction = self.unet(torch.cat([noisy, sources], 1), timesteps, text).sample
+        prediction = self.unet(torch.cat([noisy, sources], 1), timesteps, text).sample.float()
         wanted = noise if self.scheduler.config.prediction_type == "epsilon" else \
             self.scheduler.get_velocity(targets, noise, timesteps)
         return F.mse_loss(prediction, wanted)
 
     @torch.no_grad()
     def generate(self, images: np.ndarray, instructions: Sequence[str], seeds: Sequence[int],
-                 steps: int | None = None) -> np.ndarray:
+                 steps: int | None = None, image_guidance: float | None = None,
+                 text_guidance: float | None = None) -> np.ndarray:
         from foam.data.dataset import resize_frames
 
         images = resize_frames(np.asarray(images), self.config.image_size)
@@ -279,7 +283,8 @@ class PretrainedImaginer(torch.nn.Module):
             output = self.pipeline(
                 instruction, image=to_pixels(image[None]).add(1).div(2),
                 num_inference_steps=steps or self.config.sample_steps,
-                image_guidance_scale=self.config.image_guidance, guidance_scale=self.config.text_guidance,
+                image_guidance_scale=image_guidance or self.config.image_guidance,
+                guidance_scale=text_guidance or self.config.text_guidance,
                 generator=torch.Generator().manual_seed(int(seed)), output_type="np")
             results.append(np.clip(np.round(output.images[0] * 255), 0, 255).astype(np.uint8))
         return np.stack(results)
@@ -306,8 +311,8 @@ def build_imaginer(config: ImagineConfig, instructions: Sequence[str] = ()) -> I
 
 def read_config(directory: Path) -> ImagineConfig:
     path = directory / CONFIG_FILE
-    if not directory.is_dir():
-        raise InputFileError(directory, "is not an imagination checkpoint folder",
+    if not directory.is_dir() or not path.exists():
+        raise InputFileError(directory, "is not an imagination checkpoint folder (no config.json)",
                              "give a `foam imagine train` output folder or one of its checkpoints")
     with reading(path, CHECKPOINT_FIX):
         return ImagineConfig.from_dict(json.loads(path.read_text()))

@@ -13,6 +13,7 @@ inside it starts the phase again (it is deterministic, so the result is the same
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import time
@@ -92,6 +93,12 @@ def _save_checkpoint(out: Path, model: Imaginer, step: int, optimizer: torch.opt
     return final
 
 
+def autocast(config: ImagineConfig) -> contextlib.AbstractContextManager:
+    if config.mixed_precision == "bf16":
+        return torch.autocast("cpu", dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
 def _train_vae(model: Imaginer, images: np.ndarray, out: Path, progress: bool) -> float:
     """The small latent model's autoencoder, on every training frame (first frames and goals)."""
     from tqdm import tqdm
@@ -105,12 +112,13 @@ def _train_vae(model: Imaginer, images: np.ndarray, out: Path, progress: bool) -
     with (out / "vae_log.jsonl").open("w") as log:
         for step in tqdm(range(1, config.vae_steps + 1), desc="imagine: VAE", disable=not progress):
             pixels = to_pixels(images[batches.integers(0, len(images), config.batch_size)])
-            loss, terms = model.vae_loss(pixels, noise)
+            with autocast(config):
+                loss, terms = model.vae_loss(pixels, noise)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
             if step % 10 == 0 or step == config.vae_steps:
-                log.write(json.dumps({"step": step, "loss": float(loss), **terms}) + "\n")
+                log.write(json.dumps({"step": step, "loss": loss.item(), **terms}) + "\n")
     model.vae.eval().requires_grad_(False)
     scale = model.set_latent_scale(images)
     logger.info("VAE: %d steps, latent scale %.3f", config.vae_steps, scale)
@@ -202,7 +210,8 @@ def train_imagination(
                    initial=start_step, total=steps)
         for step in bar:
             index = torch.from_numpy(batches.integers(0, len(train_set), config.batch_size))
-            loss = model.loss(sources[index], targets[index], text[index], noise)
+            with autocast(config):
+                loss = model.loss(sources[index], targets[index], text[index], noise)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
