@@ -187,9 +187,14 @@ def test_a_stalled_camera_stops_the_loop_within_the_stated_time(tmp_path):
     arm.close()
     assert result.ending == "safety" and result.stop_reason.startswith("stale observation")
     assert arm.stopped and result.events[-1]["kind"] == "stale_observation"
-    # Stopped within the limit plus one tick of detection (and scheduling slack on a busy machine).
-    assert stale_after < stopped_at - last_frame < stale_after + 1 / hz + 0.05
-    assert read_episode(result.episode).length == result.steps
+    # Never before the limit; after it, at the next tick: at most stale_after * hz + 1 ticks ran
+    # on the last frame (a starved process runs fewer, never more). The wall-clock bound allows
+    # for scheduling on a busy machine.
+    assert stale_after < stopped_at - last_frame < stale_after + 1 / hz + 0.5
+    episode = read_episode(result.episode)
+    assert episode.length == result.steps
+    on_last_frame = int(np.sum(episode.images["head"][:, 0, 0, 0] == source.delivered))
+    assert 1 <= on_last_frame <= stale_after * hz + 1
 
 
 def test_ticks_that_overrun_more_than_k_times_in_a_row_stop_the_loop():

@@ -50,7 +50,8 @@ def test_sim_robot_follows_the_protocol_and_its_kinematics():
         assert np.linalg.norm(robot.tool_positions(moved)[0] - expected[0]) > 0.02
         np.testing.assert_array_equal(robot.env.get_state(), before)
         robot.command(moved)
-        assert robot.observe().stamp >= observation.stamp
+        time.sleep(0.01)
+        assert robot.observe().stamp > observation.stamp + 0.01  # the sim's view is always current
         robot.home()
         np.testing.assert_array_equal(robot.env.get_state(), robot.env.initial_state)
         info = robot.episode_info()

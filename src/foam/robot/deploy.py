@@ -69,8 +69,9 @@ class DeployConfig:
 
 @dataclass
 class DeployResult:
-    """What one deployed episode did. Times are seconds; ``lateness`` is each tick's start
-    after its schedule, ``work`` the time from its start to its command."""
+    """What one deployed episode did. Times are seconds: ``starts`` of the ticks that sent a
+    command (``time.perf_counter``), ``work`` from each start to its command, ``cpu_s`` the
+    process CPU time (user + sys, all threads) the loop used."""
 
     robot: str
     steps: int
@@ -78,19 +79,22 @@ class DeployResult:
     ending: str  # "max_steps", "signal" or "safety"
     events: list[dict[str, Any]]
     hz: float
-    lateness: np.ndarray
+    starts: np.ndarray
     work: np.ndarray
+    cpu_s: float = 0.0
     episode: Path | None = None
 
     def timing(self) -> dict[str, float]:
-        """Ticks on time (work within the period), and the start jitter p50/p99 in ms."""
+        """Ticks on time (work within the period); jitter, the p50/p99 of |interval between
+        tick starts - period| in ms; the median work and CPU time per tick in ms."""
         period = 1.0 / self.hz
-        if not len(self.work):
-            return {"ticks": 0, "on_time": 0.0, "jitter_p50_ms": 0.0, "jitter_p99_ms": 0.0, "work_p50_ms": 0.0}
-        return {"ticks": len(self.work), "on_time": float(np.mean(self.work <= period)),
-                "jitter_p50_ms": 1e3 * float(np.percentile(self.lateness, 50)),
-                "jitter_p99_ms": 1e3 * float(np.percentile(self.lateness, 99)),
-                "work_p50_ms": 1e3 * float(np.percentile(self.work, 50))}
+        ticks = len(self.work)
+        jitter = np.abs(np.diff(self.starts) - period) if ticks > 1 else np.zeros(1)
+        return {"ticks": ticks, "on_time": float(np.mean(self.work <= period)) if ticks else 0.0,
+                "jitter_p50_ms": 1e3 * float(np.percentile(jitter, 50)),
+                "jitter_p99_ms": 1e3 * float(np.percentile(jitter, 99)),
+                "work_p50_ms": 1e3 * float(np.median(self.work)) if ticks else 0.0,
+                "cpu_ms_per_tick": 1e3 * self.cpu_s / max(ticks, 1)}
 
     def to_dict(self) -> dict[str, Any]:
         return {"robot": self.robot, "steps": self.steps, "stop_reason": self.stop_reason, "ending": self.ending,
@@ -172,9 +176,10 @@ def run_loop(robot: Robot, policy: Policy, config: DeployConfig, *, instruction:
     period = 1.0 / config.hz
     safety = SafetyFilter(robot.limits, config.hz, config.safety, robot.tool_positions)
     recorder = _Recorder()
-    lateness, work = [], []
+    starts, work = [], []
     stop_reason, ending = f"max_steps ({config.max_steps})", "max_steps"
     error: BaseException | None = None
+    cpu_started = time.process_time()
     with _Signals() as signals:
         try:
             observation = robot.observe()
@@ -203,7 +208,7 @@ def run_loop(robot: Robot, policy: Policy, config: DeployConfig, *, instruction:
                 robot.command(action)
                 recorder.add(observation, action, config.hz)
                 done = time.perf_counter()
-                lateness.append(started - next_start)
+                starts.append(started)
                 work.append(done - started)
                 overruns = overruns + 1 if done - started > period else 0
                 if overruns > config.safety.max_overruns:
@@ -222,6 +227,7 @@ def run_loop(robot: Robot, policy: Policy, config: DeployConfig, *, instruction:
             stop_reason = f"error: {type(caught).__name__}: {caught}"
         finally:
             robot.stop()
+            cpu_s = time.process_time() - cpu_started
         episode = None
         if config.record is not None and recorder.action:
             kinds = [event["kind"] for event in safety.events]
@@ -234,7 +240,7 @@ def run_loop(robot: Robot, policy: Policy, config: DeployConfig, *, instruction:
     if error is not None:
         raise error
     return DeployResult(robot=robot.name, steps=len(recorder.action), stop_reason=stop_reason, ending=ending,
-                        events=safety.events, hz=config.hz, lateness=np.array(lateness), work=np.array(work),
+                        events=safety.events, hz=config.hz, starts=np.array(starts), work=np.array(work), cpu_s=cpu_s,
                         episode=episode)
 
 

@@ -51,12 +51,13 @@ class SimRobot:
         self.stopped = False
 
     def _set(self, observation: dict[str, Any], info: dict[str, Any]) -> None:
-        self._observation, self._stamp, self.last_info = observation, time.monotonic(), info
+        self._observation, self.last_info = observation, info
 
     def observe(self) -> Observation:
+        # Simulated time stands still between commands, so the last step's frame is current.
         observation = self._observation
         return Observation(qpos=observation["qpos"], images=observation.get("images", {}),
-                           stamp=self._stamp, qvel=observation["qvel"])
+                           stamp=time.monotonic(), qvel=observation["qvel"])
 
     def command(self, action: np.ndarray) -> None:
         observation, _, _, _, info = self.env.step(action)
