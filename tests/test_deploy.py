@@ -97,7 +97,7 @@ def test_deploy_on_sim_gives_the_actions_of_eval_from_the_same_state(checkpoint,
         np.testing.assert_array_equal(deployed, evaluated_action)
     episode = read_episode(report["episode"])
     np.testing.assert_array_equal(episode.action, np.stack(evaluated).astype(np.float32))
-    assert episode.sim is True and episode.seed == EVAL_SEED_BASE and episode.task == TASK
+    assert (episode.sim, episode.seed, episode.task, episode.fps) == (True, EVAL_SEED_BASE, TASK, 50)
     assert json.loads(episode.extras["safety_events"]) == []
 
 

@@ -75,6 +75,15 @@ def test_export_then_import_gives_the_arrays_back(arm_data, tmp_path):
             assert error.mean() < shifted.mean()  # each frame is its own, not its neighbour
 
 
+def test_an_imported_arm_episode_views(arm_data, tmp_path):
+    from foam.data.view import view_episode
+
+    _, lerobot = arm_data
+    path = episode_files(import_lerobot(lerobot, tmp_path / "back").root)[0]
+    view = view_episode(path, tmp_path / "view")
+    assert view.plot.read_bytes().startswith(b"\x89PNG") and view.video.stat().st_size > 0
+
+
 def test_a_foreign_dataset_without_velocity_with_other_camera_names_and_fps(arm_data, tmp_path):
     _, lerobot = arm_data
     foreign = tmp_path / "foreign"

@@ -1,7 +1,8 @@
-"""Look at one episode: an mp4 of its cameras beside the goal image, and a plot of its 14 joints.
+"""Look at one episode: an mp4 of its cameras beside the goal image, and a plot of its joints.
 
-The plot draws, per column of [left j1..j6, left gripper, right j1..j6, right gripper], the
-commanded action against the measured qpos, so tracking lag, saturated grippers or a stalled
+The plot draws, per column of [left j1..j6, left gripper, right j1..j6, right gripper] (one row
+per arm; other robots' episodes, e.g. a 7-joint arm and a gripper, get one row of their columns),
+the commanded action against the measured qpos, so tracking lag, saturated grippers or a stalled
 arm show at a glance. It renders through matplotlib's Agg canvas directly, never pyplot, so no
 GUI backend is chosen or needed.
 """
@@ -13,7 +14,17 @@ from pathlib import Path
 
 import numpy as np
 
-from foam.data.episode import ARM_COLUMNS, ARMS, GOAL_CAMERA, Episode, iter_frames, read_episode, read_info
+from foam.data.episode import (
+    ARM_COLUMNS,
+    ARMS,
+    GOAL_CAMERA,
+    STATE_DIM,
+    Episode,
+    column_names,
+    iter_frames,
+    read_episode,
+    read_info,
+)
 from foam.video import VideoWriter, compose_rollout_frame
 
 
@@ -64,24 +75,33 @@ def _letterbox(image: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
 
 
 def plot_joints(episode: Episode, out: str | Path, title: str = "") -> Path:
-    """A 2 x 7 grid (one row per arm) of action vs measured qpos over time; returns ``out``."""
+    """Action vs measured qpos over time, a 2 x 7 grid (one row per arm) for the simulator's
+    14 columns, one row of columns otherwise; returns ``out``."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     out = Path(out)
     seconds = np.arange(episode.length) / episode.fps
-    figure = Figure(figsize=(3.0 * len(ARM_COLUMNS), 2.6 * len(ARMS)), layout="constrained")
+    width = max(episode.qpos.shape[1], episode.action.shape[1])
+    if episode.qpos.shape[1] == episode.action.shape[1] == STATE_DIM:
+        rows = [[f"{arm} {name}" for name in ARM_COLUMNS] for arm in ARMS]
+    else:
+        rows = [list(column_names(width))]
+    figure = Figure(figsize=(3.0 * len(rows[0]), 2.6 * len(rows)), layout="constrained")
     FigureCanvasAgg(figure)
-    axes = figure.subplots(len(ARMS), len(ARM_COLUMNS), sharex=True, squeeze=False)
-    for row, arm in enumerate(ARMS):
-        for column, name in enumerate(ARM_COLUMNS):
-            index = row * len(ARM_COLUMNS) + column
+    axes = figure.subplots(len(rows), len(rows[0]), sharex=True, squeeze=False)
+    for row, names in enumerate(rows):
+        for column, name in enumerate(names):
+            index = row * len(names) + column
             axis = axes[row][column]
-            axis.plot(seconds, episode.qpos[:, index], label="qpos (measured)", linewidth=1.2)
-            axis.plot(seconds, episode.action[:, index], label="action (target)", linewidth=1.0, linestyle="--")
-            unit = "0 open, 1 closed" if name == "gripper" else "rad"
-            axis.set_title(f"{arm} {name} [{unit}]", fontsize=9)
-            if row == len(ARMS) - 1:
+            for values, label, style in ((episode.qpos, "qpos (measured)", "-"),
+                                         (episode.action, "action (target)", "--")):
+                if index < values.shape[1]:
+                    axis.plot(seconds, values[:, index], label=label, linewidth=1.2, linestyle=style)
+            if len(rows) == len(ARMS):  # the simulator's layout, whose units are known
+                name += " [0 open, 1 closed]" if name.endswith("gripper") else " [rad]"
+            axis.set_title(name, fontsize=9)
+            if row == len(rows) - 1:
                 axis.set_xlabel("time [s]")
     axes[0][0].legend(fontsize=7, loc="best")
     figure.suptitle(f"{title}  {episode.task}: {episode.instruction}  (seed {episode.seed})".strip(), fontsize=10)

@@ -108,4 +108,6 @@ class Robot(Protocol):
 
     def episode_info(self) -> dict[str, Any]:
         """Episode-file metadata of a deployment: task, scenario, category, seed, sim and
-        ``initial_state`` (float64, what restores the start where that is possible)."""
+        ``initial_state`` (float64, what restores the start where that is possible); ``fps``
+        where the robot's time runs at its own rate (the simulator's control step), else the
+        loop's rate is used."""

@@ -162,7 +162,7 @@ class _Recorder:
         name = re.sub(r"[^A-Za-z0-9_-]+", "-", robot.name)
         episode = Episode(
             task=info["task"], instruction=instruction, scenario=info["scenario"], category=info["category"],
-            seed=int(info["seed"]), fps=max(1, round(hz)), qpos=np.stack(self.qpos), qvel=np.stack(self.qvel),
+            seed=int(info["seed"]), fps=int(info.get("fps", max(1, round(hz)))), qpos=np.stack(self.qpos), qvel=np.stack(self.qvel),
             action=np.stack(self.action), initial_state=np.asarray(info["initial_state"], np.float64),
             images={camera: np.stack(frames) for camera, frames in self.images.items()},
             sim=bool(info["sim"]), extras=extras | ({"success": info["success"]} if "success" in info else {}))

@@ -86,5 +86,5 @@ class SimRobot:
     def episode_info(self) -> dict[str, Any]:
         env = self.env
         return {"task": env.task.name, "instruction": env.task.instruction, "scenario": env.task.scenario,
-                "category": env.task.category, "seed": self.seed, "sim": True,
+                "category": env.task.category, "seed": self.seed, "sim": True, "fps": round(self.control_hz),
                 "initial_state": env.initial_state, "success": bool(self.last_info.get("success", False))}
