@@ -32,6 +32,8 @@ torch.set_num_threads(1)
 TASK = "pick_left_red_block"
 SIZE = (48, 64)
 STEPS = 10
+# Tests not about overruns never stop for one, however busy the machine (ticks at 100-200 Hz).
+PATIENT = 10_000
 
 
 @pytest.fixture(scope="module")
@@ -121,7 +123,8 @@ def _scripted(actions_by_step):
 def test_out_of_limit_actions_are_clipped_never_forwarded(tmp_path):
     arm = FakeArm()
     result = run_loop(arm, _scripted(lambda step: [5.0, -7.0, 3.0]),
-                      DeployConfig(hz=200, max_steps=50, record=tmp_path, safety=SafetyConfig(max_joint_speed=None)),
+                      DeployConfig(hz=200, max_steps=50, record=tmp_path,
+                                   safety=SafetyConfig(max_joint_speed=None, max_overruns=PATIENT)),
                       instruction="go")
     sent = np.stack(arm.commands)
     assert np.all(sent <= [1.0, 1.0, 1.0]) and np.all(sent >= [-1.0, -1.0, 0.0])
@@ -134,19 +137,21 @@ def test_out_of_limit_actions_are_clipped_never_forwarded(tmp_path):
 def test_a_huge_jump_is_limited_to_the_speed_per_tick():
     arm = FakeArm()
     result = run_loop(arm, _scripted(lambda step: [0.9, 0.0, 1.0]),
-                      DeployConfig(hz=100, max_steps=5, safety=SafetyConfig(max_joint_speed=0.5)), instruction="go")
+                      DeployConfig(hz=100, max_steps=5, safety=SafetyConfig(max_joint_speed=0.5, max_overruns=PATIENT)),
+                      instruction="go")
     sent = np.stack(arm.commands)
     np.testing.assert_allclose(sent[:, 0], 0.005 * np.arange(1, 6))  # 0.5 rad/s at 100 Hz
     assert np.all(sent[:, 2] == 1.0)  # the gripper may snap shut
     assert result.events[0] == {"step": 0, "kind": "joint_step",
-                                "detail": "a 0.900 rad jump limited to 0.005 rad per tick"}
+                                "detail": "a 0.900 rad jump of column 0 limited to 0.005 rad per tick"}
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf])
 def test_a_non_finite_action_stops_the_arm_and_is_never_sent(bad, tmp_path):
     arm = FakeArm()
     result = run_loop(arm, _scripted(lambda step: [0.01 * step, bad if step == 3 else 0.0, 0.0]),
-                      DeployConfig(hz=200, max_steps=20, record=tmp_path), instruction="go")
+                      DeployConfig(hz=200, max_steps=20, record=tmp_path, safety=SafetyConfig(max_overruns=PATIENT)),
+                      instruction="go")
     assert len(arm.commands) == 3 and np.all(np.isfinite(np.stack(arm.commands)))
     assert arm.stopped and result.ending == "safety" and "NaN/inf in columns [1] at step 3" in result.stop_reason
     episode = read_episode(result.episode)
@@ -157,7 +162,8 @@ def test_the_workspace_box_holds_the_last_safe_command():
     arm = FakeArm()
     result = run_loop(arm, _scripted(lambda step: [0.02 * (step + 1), 0.0, 0.0]),
                       DeployConfig(hz=200, max_steps=10,
-                                   safety=SafetyConfig(max_joint_speed=None, workspace=((-0.1, -1, 0), (0.05, 1, 1)))),
+                                   safety=SafetyConfig(max_joint_speed=None, workspace=((-0.1, -1, 0), (0.05, 1, 1)),
+                                                       max_overruns=PATIENT)),
                       instruction="go")
     sent = np.stack(arm.commands)[:, 0]
     np.testing.assert_allclose(sent, [0.02, 0.04] + [0.04] * 8)  # 0.06 would leave the box
@@ -180,7 +186,7 @@ def test_a_stalled_camera_stops_the_loop_within_the_stated_time(tmp_path):
     stale_after, hz = 0.1, 50.0
     result = run_loop(arm, _scripted(lambda step: [0.0, 0.0, 0.0]),
                       DeployConfig(hz=hz, max_steps=500, record=tmp_path,
-                                   safety=SafetyConfig(stale_after_s=stale_after)),
+                                   safety=SafetyConfig(stale_after_s=stale_after, max_overruns=PATIENT)),
                       instruction="go")
     stopped_at = time.monotonic()
     _, last_frame = arm.camera_sources["head"].read()
@@ -220,7 +226,8 @@ def test_a_signal_mid_episode_stops_the_arm_and_leaves_a_complete_episode(number
             os.kill(os.getpid(), number)
         return np.array([0.01 * step, 0.0, 0.0])
 
-    result = run_loop(arm, policy, DeployConfig(hz=100, max_steps=1000, record=tmp_path), instruction="wave")
+    result = run_loop(arm, policy, DeployConfig(hz=100, max_steps=1000, record=tmp_path,
+                                                safety=SafetyConfig(max_overruns=PATIENT)), instruction="wave")
     assert arm.stopped and result.ending == "signal" and result.steps == 6
     assert signal.getsignal(number) is previous
     episode = read_episode(result.episode)
@@ -241,9 +248,41 @@ def test_a_failing_robot_is_still_stopped_and_its_episode_kept(tmp_path):
 
     arm.command = failing
     with pytest.raises(ConnectionError, match="link lost"):
-        run_loop(arm, _scripted(lambda step: [0.0, 0.0, 0.0]), DeployConfig(hz=200, max_steps=20, record=tmp_path),
+        run_loop(arm, _scripted(lambda step: [0.0, 0.0, 0.0]), DeployConfig(hz=200, max_steps=20, record=tmp_path,
+                                                                         safety=SafetyConfig(max_overruns=PATIENT)),
                  instruction="go")
     assert arm.stopped
     [path] = tmp_path.glob("*.hdf5")
     episode = read_episode(path)
     assert episode.length == 4 and episode.extras["deploy_stop_reason"] == "error: ConnectionError: link lost"
+
+
+def test_the_sim_workspace_check_uses_the_env_kinematics():
+    from foam.robot.sim import SimRobot
+
+    robot = SimRobot(TASK, seed=0, image_size=(32, 40))
+    home = robot.observe().qpos.astype(np.float64)
+    tools = robot.tool_positions(home)
+    box = (tuple(tools.min(axis=0) - 0.01), tuple(tools.max(axis=0) + 0.01))  # 1 cm around both tools
+
+    def reach(observation, step):
+        target = home.copy()
+        target[0] += 0.015 * (step + 1)  # the left base joint swings the tool down and back
+        return target
+
+    safety = SafetyConfig(max_joint_speed=None, workspace=box, max_overruns=PATIENT)
+    result = run_loop(robot, reach, DeployConfig(hz=200, max_steps=8, safety=safety), instruction="reach")
+    robot.close()
+    held = [event["step"] for event in result.events if event["kind"] == "workspace"]
+    assert result.ending == "max_steps" and held == [3, 4, 5, 6, 7]  # once outside, every later tick is held
+    assert "tool at [0.253, 0.36, 0.309] m would leave the box" in result.events[-1]["detail"]
+
+
+def test_bad_safety_settings_are_refused_by_name(capsys):
+    with pytest.raises(ValueError, match="each low below its high"):
+        SafetyConfig(workspace=((0, 0, 0), (1, -1, 1)))
+    with pytest.raises(ValueError, match="max_joint_speed must be > 0"):
+        SafetyConfig(max_joint_speed=0.0)
+    with pytest.raises(SystemExit):
+        main(["deploy", "ckpt", "--robot", "sim:x", "--instruction", "x", "--workspace", "1,2,3"])
+    assert "is not x0,y0,z0,x1,y1,z1" in capsys.readouterr().err

@@ -145,7 +145,8 @@ def test_xarm_deployed_episode_is_a_7_plus_1_dof_real_episode(monkeypatch, tmp_p
     robot = XArmRobot("10.0.0.3", cameras={"head": StaticCamera(), "wrist": StaticCamera("wrist", value=7)})
     start = robot.observe().qpos.astype(np.float64)
     result = run_loop(robot, lambda observation, step: start + 0.001 * (step + 1),
-                      DeployConfig(hz=200, max_steps=6, record=tmp_path, safety=SafetyConfig(max_joint_speed=1.0)),
+                      DeployConfig(hz=200, max_steps=6, record=tmp_path,
+                                   safety=SafetyConfig(max_joint_speed=1.0, max_overruns=10_000)),
                       instruction="put the cup on the plate")
     episode = read_episode(result.episode)
     assert (episode.length, episode.qpos.shape[1], episode.action.shape[1]) == (6, 8, 8)

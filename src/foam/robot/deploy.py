@@ -351,6 +351,7 @@ def deploy(checkpoint: str | Path, robot: str | Robot, *, instruction: str, conf
         extras = {"deploy_checkpoint": str(checkpoint), "deploy_goal": goal_name}
         return run_loop(robot, act, config, instruction=instruction, extras=extras)
     finally:
+        robot.stop()  # again after the loop's own stop: also ends a move home cut short by Ctrl-C
         robot.close()
 
 

@@ -104,9 +104,10 @@ class SafetyFilter:
         step_limited = np.where(self.joints, np.clip(safe, self._last - self.max_step, self._last + self.max_step),
                                 safe)
         if not np.array_equal(step_limited, safe):
-            jump = float(np.max(np.abs(safe - self._last)[self.joints]))
-            self.event(step, "joint_step", f"a {jump:.3f} rad jump limited to {self.max_step[self.joints].max():.3f} "
-                                           "rad per tick")
+            jumps = np.abs(safe - self._last)
+            worst = int(np.argmax(np.where(step_limited != safe, jumps, -1.0)))
+            self.event(step, "joint_step", f"a {jumps[worst]:.3f} rad jump of column {worst} limited to "
+                                           f"{self.max_step[worst]:.3f} rad per tick")
         safe = step_limited
         if self.tool_positions is not None:
             tools = self.tool_positions(safe)
