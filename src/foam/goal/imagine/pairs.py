@@ -59,6 +59,12 @@ def first_frame(path: str | Path) -> np.ndarray:
     return np.asarray(next(iter_frames(path, GOAL_CAMERA, batch_size=1))[0])
 
 
+def episode_name(info) -> str:
+    """An episode pair's name: its task and seed (the scene), not its file name, so that the
+    same episode in another folder is recognised and another folder's ``ep00000`` is not."""
+    return f"{info.task}@{info.seed}"
+
+
 def episode_pairs(folder: str | Path, image_size: tuple[int, int]) -> PairSet:
     """One pair per episode file of ``folder``."""
     from foam.data.dataset import resize_frames
@@ -76,7 +82,7 @@ def episode_pairs(folder: str | Path, image_size: tuple[int, int]) -> PairSet:
         targets.append(read_episode(path, load_images=False).goal_image)
         infos.append(info)
     return PairSet(resize_frames(np.stack(sources), image_size), resize_frames(np.stack(targets), image_size),
-                   tuple(i.instruction for i in infos), tuple(p.name for p in files),
+                   tuple(i.instruction for i in infos), tuple(episode_name(i) for i in infos),
                    tuple(i.task for i in infos), tuple(i.scenario for i in infos), tuple(i.seed for i in infos))
 
 
