@@ -264,6 +264,9 @@ class Item:
         parts: the primitives, in the object's frame (origin at its middle, x along its length).
         mass: total mass (kg), shared among the parts by volume.
         friction: sliding friction of the colliding parts.
+        rolling: rolling friction (m) of the colliding parts; a round object with some stops
+            rolling once dropped, as a real one does on a wooden floor (0: MuJoCo's default
+            contacts, which let it roll on).
         rest_height: height of the origin above the surface it lies on in its resting pose (m).
         radius: horizontal bounding radius around the origin (m), for clearances.
         grasp: where and how a gripper takes it.
@@ -276,6 +279,7 @@ class Item:
     rest_height: float
     radius: float
     grasp: Grasp
+    rolling: float = 0.0
 
     @property
     def joint(self) -> str:
@@ -292,7 +296,8 @@ class Item:
             size = list(part.size) + [0.0] * (3 - len(part.size))
             body.add_geom(name=self.name if index == 0 else f"{self.name}/{index}", type=_GEOM_TYPES[part.type],
                           size=size, rgba=part.rgba, mass=self.mass * part.volume() / total,
-                          friction=[self.friction, 0.01, 0.001], condim=4, **placement, **contact)
+                          friction=[self.friction, 0.01, self.rolling or 0.001], condim=6 if self.rolling else 4,
+                          **placement, **contact)
 
     def grasp_target(self, pos: np.ndarray, mat: np.ndarray) -> tuple[np.ndarray, float]:
         """(tcp position, tool yaw) of the object's grasp given its world pose; the yaw is
@@ -318,7 +323,7 @@ def _bottle(name: str, body_rgba: tuple[float, float, float, float], cap_rgba: t
         Part("cylinder", (0.52 * radius, cap / 2), cap_rgba, pos=(length / 2 - cap / 2, 0, 0), quat=along_x),
     )
     return Item(name=name, parts=parts, mass=mass, friction=1.0, rest_height=radius, radius=length / 2,
-                grasp=Grasp(point=(middle, 0.0, 0.2 * radius), width=2 * radius))
+                grasp=Grasp(point=(middle, 0.0, 0.2 * radius), width=2 * radius), rolling=0.005)
 
 
 def _banana() -> Item:
@@ -341,13 +346,13 @@ def _apple() -> Item:
     red, brown, green = (0.80, 0.07, 0.07, 1.0), (0.35, 0.22, 0.08, 1.0), (0.20, 0.60, 0.15, 1.0)
     parts = (
         Part("ellipsoid", (0.036, 0.036, 0.032), red),
-        Part("cylinder", (0.022, 0.004), red, pos=(0, 0, -0.028)),
+        Part("cylinder", (0.028, 0.004), red, pos=(0, 0, -0.028)),
         Part("capsule", (0.003,), brown, fromto=(0, 0, 0.028, 0.002, 0, 0.044), collide=False),
         Part("ellipsoid", (0.013, 0.006, 0.002), green, pos=(0.010, 0, 0.040), quat=(0.966, 0, -0.259, 0),
              collide=False),
     )
     return Item(name="apple", parts=parts, mass=0.15, friction=1.0, rest_height=0.032, radius=0.04,
-                grasp=Grasp(point=(0.0, 0.0, 0.004), width=0.072, symmetry=np.pi / 2))
+                grasp=Grasp(point=(0.0, 0.0, 0.004), width=0.072, symmetry=np.pi / 2), rolling=0.005)
 
 
 APPLE = _apple()

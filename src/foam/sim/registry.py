@@ -27,6 +27,7 @@ SCENARIO_MODULES: tuple[str, ...] = (
     "foam.sim.scenarios.open_drawer",
     "foam.sim.scenarios.close_drawer",
     "foam.sim.scenarios.put_in_drawer",
+    "foam.sim.scenarios.dual_put_in_drawer",
 )
 
 

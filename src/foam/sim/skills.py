@@ -21,13 +21,14 @@ def down_rotation(yaw: float) -> np.ndarray:
 
 def leaned_down_rotation(yaw: float, lean: float, toward: np.ndarray) -> np.ndarray:
     """``down_rotation(yaw)`` with the tool axis leaned ``lean`` rad from vertical towards the
-    horizontal direction ``toward`` (perpendicular to the tool x axis): an arm reaches farther
-    across the robot's midline that way than pointing straight down."""
-    x = np.array([np.cos(yaw), np.sin(yaw), 0.0])
-    d = np.array([toward[0], toward[1], 0.0])
-    d -= d.dot(x) * x
-    d /= np.linalg.norm(d)
+    horizontal direction ``toward``, the tool x axis kept as near the ``yaw`` direction as that
+    allows (leaning along it pitches what the fingers hold; across it, tilts the fingers' closing
+    axis). A sideways-mounted arm reaches farther across the robot's midline leaning."""
+    d = np.array([toward[0], toward[1], 0.0]) / np.linalg.norm(toward[:2])
     z = np.sin(lean) * d - np.cos(lean) * np.array([0.0, 0.0, 1.0])
+    x = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    x -= x.dot(z) * z
+    x /= np.linalg.norm(x)
     return np.column_stack([x, np.cross(z, x), z])
 
 

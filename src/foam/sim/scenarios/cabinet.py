@@ -68,14 +68,17 @@ def gripper_touches(sim: Sim, side: str, body: str) -> bool:
     return any(sim.geoms_touch(pad, body_id) for pad in sim.arms[side].pad_geoms)
 
 
-def pull_open(sim: Sim, options: CabinetOptions, drawer: str, distance: float) -> list[Waypoint]:
+def pull_open(sim: Sim, options: CabinetOptions, drawer: str, distance: float,
+              along_handle: float = 0.0) -> list[Waypoint]:
     """The right arm's waypoints that open ``drawer`` by ``distance``: grasp its handle from the
-    front (turned ``approach_yaw``, tilted down for low handles), pull, let go, back off and
-    rise clear of the drawer front. Going home is the caller's."""
+    front (turned ``approach_yaw``, tilted down for low handles) ``along_handle`` metres from its
+    middle towards the cabinet's +y side, pull, let go, back off and rise clear of the drawer
+    front. Going home is the caller's."""
     cabinet = options.cabinet
-    handle = sim.site_pos(cabinet.handle_site(drawer))
+    u = pull_direction(sim, cabinet)
+    handle = sim.site_pos(cabinet.handle_site(drawer)) + along_handle * np.cross([0.0, 0.0, 1.0], -u)
     # Rise until the lower open finger is above the drawer front (top drawer: nothing above).
     rise = cabinet.slot_height / 2 + sim.robot.arm.stroke / 2 + 0.04 if drawer != cabinet.drawers[-1] else 0.10
     pitch = reach_pitch(handle[2], sim.robot.shoulder[2], low=options.min_pitch)
-    return pull_handle(handle, pull_direction(sim, cabinet), distance, rise=rise, pitch=pitch,
+    return pull_handle(handle, u, distance, rise=rise, pitch=pitch,
                        yaw=options.approach_yaw, timing=options.timing)

@@ -39,6 +39,8 @@ class PutInDrawerOptions(CabinetOptions):
     Attributes:
         items: the objects (props with their grasp metadata); a task names one by its name.
         start_open: initial opening of the bottom drawer (m).
+        placement: the cabinet's footprint centre and yaw: in front of the robot, near its
+            midline, where both arms reach into the open drawer (docs/benchmark.md).
         item_place: where the named object starts on the floor (x, |y| on the acting arm's
             side, yaw about its length pointing away from the robot).
         park: floor point (x, y) behind the robot where the objects not in the task wait,
@@ -48,7 +50,7 @@ class PutInDrawerOptions(CabinetOptions):
             have closed this fraction of the way to the object's grasp width.
         drop_depth: how far behind the drawer front's inner face the object's centre is let go,
             as a fraction of the opening (0.5: the middle of the exposed part).
-        drop_gap: height of the object's bottom above the drawer floor when let go (m).
+        drop_gap: height of the object's lowest point above the drawer floor when let go (m).
         carry_margin: how far the carried object's bottom clears the drawer front (m).
         lean_gain, max_lean: the placing tcp leans from vertical towards the far side by
             ``lean_gain`` rad per metre that the drop point lies across the arm's shoulder
@@ -58,9 +60,9 @@ class PutInDrawerOptions(CabinetOptions):
 
     items: tuple[Item, ...] = (APPLE, BANANA, BLUE_BOTTLE, GREEN_BOTTLE)
     start_open: Range = (0.20, 0.20)
-    placement: PoseRange = field(default_factory=lambda: PoseRange(x=(0.80, 0.86), y=(-0.03, 0.03),
+    placement: PoseRange = field(default_factory=lambda: PoseRange(x=(0.76, 0.82), y=(-0.03, 0.03),
                                                                     yaw=(-0.08, 0.08)))
-    item_place: PoseRange = field(default_factory=lambda: PoseRange(x=(0.26, 0.34), y=(0.28, 0.33),
+    item_place: PoseRange = field(default_factory=lambda: PoseRange(x=(0.28, 0.36), y=(0.32, 0.37),
                                                                      yaw=(-0.4, 0.4)))
     park: tuple[float, float] = (-1.0, -1.2)
     park_spacing: float = 0.3
@@ -69,9 +71,8 @@ class PutInDrawerOptions(CabinetOptions):
     drop_depth: float = 0.5
     drop_gap: float = 0.02
     carry_margin: float = 0.03
-    lean_gain: float = 5.0
-    max_lean: float = 0.7
-    approach_yaw: float = 0.0
+    lean_gain: float = 8.0
+    max_lean: float = 0.8
     timing: Timing = field(default_factory=lambda: Timing(reach=70, descend=35, grip=20, lift=50, transport=70,
                                                           retreat=30, home=70))
 
@@ -167,33 +168,43 @@ def put_in_progress(sim: Sim, task: TaskSpec, options: PutInDrawerOptions, scene
 
 
 def drop_point(sim: Sim, item: Item, options: PutInDrawerOptions, opening: float) -> np.ndarray:
-    """Where the object's centre is let go: laterally centred in the drawer, ``drop_depth`` of
-    an ``opening`` behind the front's inner face, ``drop_gap`` above the floor."""
+    """Where the object's centre is let go once the drawer is open by ``opening`` (it may still
+    be shut when the plan is made): laterally centred in the drawer, ``drop_depth`` of the
+    exposed part behind the front's inner face, ``drop_gap`` above the floor."""
     origin, mat = _drawer_frame(sim, options)
-    low, _ = options.cabinet.drawer_interior()
-    local = np.array([low[0] + options.drop_depth * (opening - options.cabinet.wall), 0.0,
+    cabinet = options.cabinet
+    origin = origin + (opening - drawer_opening(sim, cabinet, DRAWER)) * pull_direction(sim, cabinet)
+    low, _ = cabinet.drawer_interior()
+    local = np.array([low[0] + options.drop_depth * (opening - cabinet.wall), 0.0,
                       low[2] + item.rest_height + options.drop_gap])
     return origin + mat @ local
 
 
 def place_in_drawer(sim: Sim, side: str, item: Item, options: PutInDrawerOptions, opening: float) -> list[Waypoint]:
     """Grasp the object by its metadata, lift it clear of the drawer front, carry it over the
-    drop point with its length along the drawer's depth, lower it, let go and rise; the tcp
-    leans across the midline as far as the drop point requires."""
+    drop point, lower it, let go and rise.
+
+    Over the drawer the tcp leans across the midline as far as the drop point requires (a
+    sideways-mounted arm reaches farther so), with the fingers closing along the drawer's
+    depth, which keeps their closing axis level: let go, the object drops straight down
+    instead of sliding off a tilted finger. An elongated object then lies across the drawer,
+    pitched by the lean, so it is let go higher by the lean's drop over its length.
+    """
     _, home_rot = sim.tcp_pose(side)
     grasp, object_yaw = item.grasp_target(sim.body_pos(item.name), sim.body_mat(item.name))
     yaw = nearest_symmetric_yaw(object_yaw, tool_yaw(home_rot), item.grasp.symmetry)
     u = pull_direction(sim, options.cabinet)
-    # The drawer's depth axis, up to the object's symmetry, nearest the yaw it was picked at.
-    place_yaw = nearest_symmetric_yaw(float(np.arctan2(u[1], u[0])), yaw, item.grasp.symmetry)
+    across_drawer = float(np.arctan2(u[1], u[0])) + np.pi / 2
+    place_yaw = nearest_symmetric_yaw(across_drawer, yaw, item.grasp.symmetry)
+    shoulder_y = mount_pos(sim.robot, side)[1]
     drop = drop_point(sim, item, options, opening)
+    lean = min(options.lean_gain * max(0.0, np.sign(shoulder_y) * (shoulder_y - drop[1])), options.max_lean)
+    drop[2] += item.radius * np.sin(lean)
+    rotation = leaned_down_rotation(place_yaw, lean, np.array([0.0, -np.sign(shoulder_y), 0.0]))
     front = sim.site_pos(options.cabinet.front_site(DRAWER))
     grasp_height = item.grasp.point[2]
     carry = front[2] + options.cabinet.drawer_half_height + options.carry_margin + item.rest_height + grasp_height
-    shoulder_y = mount_pos(sim.robot, side)[1]
-    across = max(0.0, np.sign(shoulder_y) * (shoulder_y - drop[1]))
-    lean = min(options.lean_gain * across, options.max_lean)
-    rotation = leaned_down_rotation(place_yaw, lean, np.array([0.0, -np.sign(shoulder_y), 0.0]))
+    carry += item.radius * np.sin(lean)
     waypoints = grasp_from_above(grasp, yaw, 0.0, lift=carry - grasp[2], timing=options.timing)
     waypoints += place(drop, place_yaw, grasp_height, clearance=carry - drop[2] - grasp_height,
                        timing=options.timing, rotation=rotation)
