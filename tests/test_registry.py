@@ -3,7 +3,7 @@ import pytest
 import foam
 from foam.sim.registry import get_task, select_tasks
 
-EXPECTED = {"block": 40, "dual_arm": 12, "cabinet": 14, "unseen": 4}
+EXPECTED = {"block": 40, "dual_arm": 12, "cabinet": 14, "locker": 8, "others": 8, "unseen": 4}
 
 
 def test_task_counts_per_category():
@@ -28,7 +28,7 @@ def test_unknown_name_suggests_close_matches():
 
 
 def test_selectors():
-    assert len(select_tasks(["all"])) == 66  # seen tasks only; unseen are opt-in
+    assert len(select_tasks(["all"])) == 82  # seen tasks only; unseen are opt-in
     assert {t.name for t in select_tasks(["open_drawer"])} == {"open_top_drawer", "open_middle_drawer",
                                                               "open_bottom_drawer"}
     assert len(select_tasks(["unseen", "cabinet"])) == 18

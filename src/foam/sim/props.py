@@ -363,3 +363,269 @@ GREEN_BOTTLE = _bottle("green_bottle", (0.08, 0.50, 0.18, 1.0), (0.85, 0.70, 0.1
                        length=0.16, mass=0.25)
 # --- end of the drawer-filling objects ---------------------------------------------------------
 
+
+# --- Locker, basket and pan scenarios: their objects and containers (issue 11) ----------------
+
+_WOOD, _STEEL, _DARK = (0.66, 0.42, 0.20, 1.0), (0.42, 0.44, 0.48, 1.0), (0.10, 0.10, 0.11, 1.0)
+_SILVER = (0.72, 0.73, 0.76, 1.0)
+# A part's axis along the object's x (capsules and cylinders run along their local z).
+_ALONG_X = (0.7071068, 0.0, 0.7071068, 0.0)
+_ALONG_Y = (0.7071068, -0.7071068, 0.0, 0.0)
+
+
+def _hammer() -> Item:
+    """A wooden handle along x with a red rubber grip and a steel head across its +x end;
+    grasped from the front (tool along +x) round the handle's grip end."""
+    parts = (
+        Part("box", (0.085, 0.011, 0.011), _WOOD, pos=(-0.015, 0, -0.003)),
+        Part("box", (0.016, 0.038, 0.014), _STEEL, pos=(0.085, 0, 0)),
+        Part("box", (0.030, 0.0125, 0.0125), (0.75, 0.10, 0.08, 1.0), pos=(-0.072, 0, -0.003), collide=False),
+        Part("box", (0.017, 0.008, 0.006), _DARK, pos=(0.085, -0.040, 0.004), collide=False),
+    )
+    return Item(name="hammer", parts=parts, mass=0.25, friction=1.0, rest_height=0.014, radius=0.11,
+                grasp=Grasp(point=(-0.068, 0.0, 0.008), width=0.022, approach="front"))
+
+
+def _camera() -> Item:
+    """A dark body with a silver lens barrel on its +y face, a viewfinder hump and a red
+    shutter button; grasped from the front across the body's -x end, clear of the lens."""
+    parts = (
+        Part("box", (0.050, 0.020, 0.030), (0.16, 0.16, 0.18, 1.0)),
+        Part("cylinder", (0.019, 0.012), _SILVER, pos=(0.020, 0.032, 0.0), quat=_ALONG_Y),
+        Part("cylinder", (0.014, 0.002), (0.05, 0.10, 0.25, 1.0), pos=(0.020, 0.044, 0.0), quat=_ALONG_Y,
+             collide=False),
+        Part("box", (0.015, 0.015, 0.007), _SILVER, pos=(0.020, 0.0, 0.037), collide=False),
+        Part("cylinder", (0.006, 0.003), (0.85, 0.10, 0.08, 1.0), pos=(-0.032, 0.004, 0.033), collide=False),
+    )
+    return Item(name="camera", parts=parts, mass=0.30, friction=1.0, rest_height=0.030, radius=0.07,
+                grasp=Grasp(point=(-0.033, 0.0, 0.0), width=0.040, approach="front"))
+
+
+def _stapler(name: str, arm_rgba: tuple[float, float, float, float],
+             base_rgba: tuple[float, float, float, float]) -> Item:
+    """A base plate, a hinge block at -x and the top arm in the stapler's colour; grasped from
+    the front across the hinge end."""
+    parts = (
+        Part("box", (0.075, 0.018, 0.006), base_rgba, pos=(0, 0, -0.017)),
+        Part("box", (0.068, 0.016, 0.011), arm_rgba, pos=(0.004, 0, 0)),
+        Part("box", (0.010, 0.017, 0.013), arm_rgba, pos=(-0.064, 0, -0.002)),
+        Part("box", (0.008, 0.012, 0.002), _SILVER, pos=(0.064, 0, 0.012), collide=False),
+    )
+    return Item(name=name, parts=parts, mass=0.18, friction=1.0, rest_height=0.023, radius=0.08,
+                grasp=Grasp(point=(-0.052, 0.0, 0.0), width=0.036, approach="front"))
+
+
+def _duck() -> Item:
+    """A yellow rubber duck facing +x: body, head, orange beak, raised tail, black eyes."""
+    yellow, orange = (0.98, 0.84, 0.10, 1.0), (0.95, 0.45, 0.05, 1.0)
+    parts = (
+        Part("ellipsoid", (0.045, 0.033, 0.026), yellow),
+        Part("cylinder", (0.022, 0.003), yellow, pos=(0, 0, -0.023)),
+        Part("sphere", (0.019,), yellow, pos=(0.035, 0, 0.032)),
+        Part("ellipsoid", (0.012, 0.009, 0.004), orange, pos=(0.057, 0, 0.029)),
+        Part("ellipsoid", (0.012, 0.010, 0.006), yellow, pos=(-0.043, 0, 0.016), quat=(0.940, 0, -0.342, 0),
+             collide=False),
+        *(Part("sphere", (0.004,), _DARK, pos=(0.045, sy * 0.013, 0.040), collide=False) for sy in (1, -1)),
+    )
+    return Item(name="duck", parts=parts, mass=0.08, friction=1.0, rest_height=0.026, radius=0.07,
+                grasp=Grasp(point=(-0.014, 0.0, 0.006), width=0.066))
+
+
+def _pig() -> Item:
+    """A pink pig facing +x: body on four legs, head with a snout and ears, a curly tail."""
+    pink, dark_pink = (0.96, 0.62, 0.70, 1.0), (0.85, 0.42, 0.52, 1.0)
+    parts = (
+        Part("ellipsoid", (0.048, 0.033, 0.029), pink),
+        Part("sphere", (0.022,), pink, pos=(0.048, 0, 0.010)),
+        Part("cylinder", (0.011, 0.005), dark_pink, pos=(0.071, 0, 0.006), quat=_ALONG_X),
+        *(Part("cylinder", (0.008, 0.006), pink, pos=(sx * 0.027, sy * 0.017, -0.031))
+          for sx in (1, -1) for sy in (1, -1)),
+        *(Part("ellipsoid", (0.006, 0.008, 0.003), dark_pink, pos=(0.042, sy * 0.013, 0.031), collide=False)
+          for sy in (1, -1)),
+        Part("sphere", (0.006,), dark_pink, pos=(-0.050, 0, 0.012), collide=False),
+    )
+    return Item(name="pig", parts=parts, mass=0.12, friction=1.0, rest_height=0.037, radius=0.08,
+                grasp=Grasp(point=(-0.018, 0.0, 0.005), width=0.066))
+
+
+def _teapot() -> Item:
+    """A light-blue teapot: round body on a flat foot, a lid with a knob, a spout towards +x and
+    a loop handle at -x; grasped across the body."""
+    blue, navy = (0.55, 0.75, 0.92, 1.0), (0.12, 0.22, 0.50, 1.0)
+    handle = ((-0.033, 0, 0.018), (-0.060, 0, 0.016), (-0.060, 0, -0.010), (-0.033, 0, -0.014))
+    parts = (
+        Part("ellipsoid", (0.040, 0.034, 0.030), blue),
+        Part("cylinder", (0.026, 0.003), blue, pos=(0, 0, -0.028)),
+        Part("cylinder", (0.020, 0.003), navy, pos=(0, 0, 0.029), collide=False),
+        Part("sphere", (0.007,), navy, pos=(0, 0, 0.036), collide=False),
+        Part("capsule", (0.007,), blue, fromto=(0.030, 0, 0.000, 0.064, 0, 0.026)),
+        *(Part("capsule", (0.005,), navy, fromto=(*a, *b)) for a, b in zip(handle, handle[1:])),
+    )
+    return Item(name="teapot", parts=parts, mass=0.30, friction=1.0, rest_height=0.031, radius=0.08,
+                grasp=Grasp(point=(0.0, 0.0, 0.006), width=0.068))
+
+
+HAMMER = _hammer()
+CAMERA = _camera()
+GREEN_STAPLER = _stapler("green_stapler", (0.10, 0.62, 0.25, 1.0), _DARK)
+BLACK_STAPLER = _stapler("black_stapler", (0.07, 0.07, 0.08, 1.0), _SILVER)
+DUCK = _duck()
+PIG = _pig()
+TEAPOT = _teapot()
+
+
+@dataclass(frozen=True)
+class BoxVolume:
+    """An axis-aligned box in a container's frame: what "inside" means for its predicate."""
+
+    low: tuple[float, float, float]
+    high: tuple[float, float, float]
+
+    def contains(self, point: np.ndarray) -> bool:
+        return bool(np.all(point >= np.array(self.low)) and np.all(point <= np.array(self.high)))
+
+
+@dataclass(frozen=True)
+class CylinderVolume:
+    """A vertical cylinder about a container's z axis, from ``low`` to ``high`` (m)."""
+
+    radius: float
+    low: float
+    high: float
+
+    def contains(self, point: np.ndarray) -> bool:
+        return bool(np.hypot(point[0], point[1]) <= self.radius and self.low <= point[2] <= self.high)
+
+
+def _box(body: mujoco.MjsBody, name: str, half: tuple[float, float, float], pos: tuple[float, float, float],
+         rgba: tuple[float, float, float, float], collide: bool = True) -> None:
+    contact = PROP_CONTACT if collide else {"contype": 0, "conaffinity": 0}
+    body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_BOX, size=list(half), pos=list(pos), rgba=rgba,
+                  friction=[0.8, 0.01, 0.001], **contact)
+
+
+@dataclass(frozen=True)
+class Locker:
+    """An open-front box standing on the table with collidable shelves: ``layers`` from the
+    bottom up, each ``layer_height`` clear inside. A mocap body (its pose is sampled state and
+    the robot cannot shove it); origin on the surface at the footprint's centre, the open front
+    towards local -x."""
+
+    name: str = "locker"
+    layers: tuple[str, ...] = ("bottom", "middle", "top")
+    inner_width: float = 0.22
+    inner_depth: float = 0.22
+    layer_height: float = 0.10
+    wall: float = 0.012
+    rgba: tuple[float, float, float, float] = (0.38, 0.50, 0.62, 1.0)
+    edge_rgba: tuple[float, float, float, float] = (0.85, 0.87, 0.90, 1.0)
+
+    @property
+    def depth(self) -> float:
+        return self.inner_depth + self.wall
+
+    @property
+    def height(self) -> float:
+        return len(self.layers) * (self.layer_height + self.wall) + self.wall
+
+    def layer_floor(self, layer: str) -> float:
+        """Height of a layer's floor (its shelf's top) above the locker's origin."""
+        return self.wall + self.layers.index(layer) * (self.layer_height + self.wall)
+
+    def front_x(self) -> float:
+        return -self.depth / 2
+
+    def layer_volume(self, layer: str) -> BoxVolume:
+        """The space of one layer: front plane to back wall, side to side, shelf to shelf."""
+        floor, x0 = self.layer_floor(layer), self.front_x()
+        half_w = self.inner_width / 2
+        return BoxVolume((x0, -half_w, floor), (x0 + self.inner_depth, half_w, floor + self.layer_height))
+
+    def build(self, parent: mujoco.MjsBody) -> None:
+        body = parent.add_body(name=self.name, mocap=True)
+        t, d, w, h = self.wall, self.depth / 2, self.inner_width / 2 + self.wall, self.height
+        _box(body, f"{self.name}/back", (t / 2, w, h / 2), (d - t / 2, 0, h / 2), self.rgba)
+        for side, sign in (("left", 1), ("right", -1)):
+            _box(body, f"{self.name}/{side}", (d, t / 2, h / 2), (0, sign * (w - t / 2), h / 2), self.rgba)
+        for index in range(len(self.layers) + 1):
+            z = index * (self.layer_height + t) + t / 2
+            _box(body, f"{self.name}/shelf{index}", (d, w - t, t / 2), (0, 0, z), self.rgba)
+            # A light front edge on every shelf, so the layers read at 120×160.
+            _box(body, f"{self.name}/edge{index}", (0.002, w - t, t / 2 + 0.001), (-d - 0.002, 0, z),
+                 self.edge_rgba, collide=False)
+
+
+@dataclass(frozen=True)
+class Basket:
+    """An open wicker basket (floor, four walls, a darker rim) as a mocap body, origin on the
+    surface at its centre; ``inner`` is the clear floor (x, y)."""
+
+    name: str = "basket"
+    inner: tuple[float, float] = (0.22, 0.26)
+    wall_height: float = 0.07
+    wall: float = 0.008
+    rgba: tuple[float, float, float, float] = (0.80, 0.62, 0.34, 1.0)
+    rim_rgba: tuple[float, float, float, float] = (0.48, 0.30, 0.14, 1.0)
+
+    def volume(self) -> BoxVolume:
+        """Inside the walls, from the floor's top to the rim: an object on the rim is outside."""
+        hx, hy = self.inner[0] / 2, self.inner[1] / 2
+        return BoxVolume((-hx, -hy, self.wall), (hx, hy, self.wall_height))
+
+    def build(self, parent: mujoco.MjsBody) -> None:
+        body = parent.add_body(name=self.name, mocap=True)
+        hx, hy, t, h = self.inner[0] / 2, self.inner[1] / 2, self.wall, self.wall_height
+        _box(body, f"{self.name}/floor", (hx + t, hy + t, t / 2), (0, 0, t / 2), self.rgba)
+        walls = {"front": ((t / 2, hy + t, h / 2), (-hx - t / 2, 0, h / 2)),
+                 "back": ((t / 2, hy + t, h / 2), (hx + t / 2, 0, h / 2)),
+                 "left": ((hx, t / 2, h / 2), (0, hy + t / 2, h / 2)),
+                 "right": ((hx, t / 2, h / 2), (0, -hy - t / 2, h / 2))}
+        for wall, (half, pos) in walls.items():
+            _box(body, f"{self.name}/{wall}", half, pos, self.rgba)
+            rim = (half[0] + 0.002, half[1] + 0.002, 0.006)
+            _box(body, f"{self.name}/{wall}_rim", rim, (pos[0], pos[1], h - 0.005), self.rim_rgba, collide=False)
+        # Woven look: two darker bands round the walls (drawn only).
+        for z in (0.025, 0.045):
+            for wall, (half, pos) in walls.items():
+                _box(body, f"{self.name}/{wall}_band{z}", (half[0] + 0.001, half[1] + 0.001, 0.003),
+                     (pos[0], pos[1], z), self.rim_rgba, collide=False)
+
+
+@dataclass(frozen=True)
+class Pan:
+    """A dark frying pan: a round floor, a low rim of ``segments`` boxes and a long handle
+    towards local -y; a mocap body, origin on the surface at the pan's centre."""
+
+    name: str = "pan"
+    radius: float = 0.088
+    rim_height: float = 0.035
+    floor: float = 0.006
+    rim_thickness: float = 0.006
+    segments: int = 20
+    handle_length: float = 0.12
+    space_above: float = 0.08
+    rgba: tuple[float, float, float, float] = (0.16, 0.16, 0.18, 1.0)
+    handle_rgba: tuple[float, float, float, float] = (0.35, 0.20, 0.10, 1.0)
+
+    def volume(self) -> CylinderVolume:
+        """Inside the rim, from the floor's top to ``space_above`` over it (a pan holds what
+        sits in it, however tall)."""
+        return CylinderVolume(self.radius - self.rim_thickness, self.floor, self.floor + self.space_above)
+
+    def build(self, parent: mujoco.MjsBody) -> None:
+        body = parent.add_body(name=self.name, mocap=True)
+        body.add_geom(name=f"{self.name}/floor", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+                      size=[self.radius, self.floor / 2, 0], pos=[0, 0, self.floor / 2], rgba=self.rgba,
+                      friction=[0.8, 0.01, 0.001], **PROP_CONTACT)
+        r = self.radius - self.rim_thickness / 2
+        half_chord = r * np.tan(np.pi / self.segments) + 0.001
+        for index in range(self.segments):
+            angle = 2 * np.pi * index / self.segments
+            body.add_geom(name=f"{self.name}/rim{index}", type=mujoco.mjtGeom.mjGEOM_BOX,
+                          size=[self.rim_thickness / 2, half_chord, self.rim_height / 2],
+                          pos=[r * np.cos(angle), r * np.sin(angle), self.rim_height / 2],
+                          quat=list(yaw_quat(angle)), rgba=self.rgba, friction=[0.8, 0.01, 0.001], **PROP_CONTACT)
+        body.add_geom(name=f"{self.name}/handle", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.012, 0, 0],
+                      fromto=[0, -self.radius, self.rim_height * 0.8, 0, -self.radius - self.handle_length,
+                              self.rim_height * 1.1], rgba=self.handle_rgba, **PROP_CONTACT)
+# --- end of the locker, basket and pan props ---------------------------------------------------

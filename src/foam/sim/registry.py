@@ -28,6 +28,9 @@ SCENARIO_MODULES: tuple[str, ...] = (
     "foam.sim.scenarios.close_drawer",
     "foam.sim.scenarios.put_in_drawer",
     "foam.sim.scenarios.dual_put_in_drawer",
+    "foam.sim.scenarios.locker",
+    "foam.sim.scenarios.basket",
+    "foam.sim.scenarios.pan",
 )
 
 
