@@ -23,6 +23,7 @@ import numpy as np
 
 from foam.sim.expert import Plan, Waypoint
 from foam.sim.handles import Sim
+from foam.sim.ik import ArmIK, IKConfig, forward_tcp
 from foam.sim.props import Item, yaw_quat
 from foam.sim.sampling import PoseRange, Range, uniform
 from foam.sim.scenario import TaskSpec
@@ -80,9 +81,10 @@ class ContainerOptions:
         carry_pitch: downward tilt of the tool (rad) while it sets a front-grasped object down
             (a high layer near the torso is reached with the tool horizontal).
         over: where a front grasp's first pose is, from its line-up (m along the object,
-            m up), and ``over_pitch`` the tool's tilt there: that pose is solved from home in
-            one jump, and this one is the one that solve reaches most reliably (development
-            probe: 2 of 24 sampled scenes missed it by over 1 cm, 3 to 13 for the others tried).
+            m up), and ``over_pitch`` the tool's tilt there: that pose is solved in one jump
+            (``solve_posture``), and this one is the one reached most reliably from home
+            (development probe: 2 of 24 sampled scenes missed by over 1 cm, 3 to 13 for the
+            others tried).
         top_pitch: downward tilt of the tool (rad, 0 horizontal) while it sets a top-grasped
             object down.
         grasp_standoff: how far behind a front grasp the tool lines up (m); short, because
@@ -223,7 +225,35 @@ def _opening_command(sim: Sim, opening: float) -> float:
     return float(np.clip(1.0 - opening / sim.robot.arm.stroke, 0.0, 1.0))
 
 
-def grasp_waypoints(sim: Sim, item: Item, carry_yaw: float, options: ContainerOptions) -> list[Waypoint]:
+# Postures the frontal-pose solve may start from besides home (offsets of the six joints,
+# rad): from home alone it lands on a wrong branch in about one scene in eight.
+_STARTS = tuple(np.array(offset) for offset in ((0, 0, 0, 0, 0, 0), (0, 0, 0, 0, 0.8, 0), (0, 0, 0, 0, -0.8, 0),
+                                                (0, 0.4, -0.6, 0, 0, 0), (0.5, 0, 0, 0, 0, 0), (0, 0, 0, 1.0, 0, 0)))
+
+
+def solve_posture(sim: Sim, side: str, pos: np.ndarray, rot: np.ndarray, tolerance: float = 0.003) -> np.ndarray:
+    """Arm joints putting the tcp at ``pos``/``rot``: differential IK from home, and from the
+    other ``_STARTS`` while it misses by more than ``tolerance`` (m); the closest one found.
+    Deterministic, so the expert stays a function of the state."""
+    arm = sim.arms[side]
+    best, best_error = arm.home, np.inf
+    for offset in _STARTS:
+        solver = ArmIK(sim, (side,), IKConfig(iterations=1, max_joint_speed=20.0))
+        q = sim.data.qpos.copy()
+        q[arm.qpos] = arm.home + offset
+        solver.reset(q)
+        for _ in range(150):
+            joints = solver.solve({side: (pos, rot)}, 0.05)[side]
+        q[arm.qpos] = joints
+        error = float(np.linalg.norm(forward_tcp(sim.model, q, arm.tcp_site)[0] - pos))
+        if error < best_error:
+            best, best_error = joints, error
+        if best_error <= tolerance:
+            break
+    return best
+
+
+def grasp_waypoints(sim: Sim, side: str, item: Item, carry_yaw: float, options: ContainerOptions) -> list[Waypoint]:
     """Take the object as its grasp metadata says and lift it ``options.lift``.
 
     "top": tool straight down (``skills.down_rotation``) at the grasp yaw nearest
@@ -242,12 +272,12 @@ def grasp_waypoints(sim: Sim, item: Item, carry_yaw: float, options: ContainerOp
         along = np.array([np.cos(yaw), np.sin(yaw)])
         rot = side_rotation(along, np.array([-along[1], along[0]]), options.front_pitch)
         line_up = grasp - options.grasp_standoff * np.array([*along, 0.0])
-        # Through a pose above and ahead of the line-up, both solved at the start and reached
-        # in joint space: straight to a low horizontal tool next to the torso, or tracked
-        # there from home, the differential IK falls into a wrong posture.
+        # Through a pose above and ahead of the line-up, solved at the start and reached in
+        # joint space: straight to a low horizontal tool next to the torso, or tracked there
+        # from home, the differential IK falls into a wrong posture.
         over = line_up + options.over[0] * np.array([*along, 0.0]) + np.array([0.0, 0.0, options.over[1]])
         over_rot = side_rotation(along, np.array([-along[1], along[0]]), options.over_pitch)
-        start = [Waypoint(over, over_rot, ready, timing.reach, "over", via_joints=True),
+        start = [Waypoint(None, None, ready, timing.reach, "over", joints=solve_posture(sim, side, over, over_rot)),
                  Waypoint(line_up, rot, ready, timing.descend, "line up")]
     else:
         raise ValueError(f"{item.name}: grasp approach {item.grasp.approach!r} is not 'top' or 'front'")
@@ -271,7 +301,7 @@ def put_plan(sim: Sim, task: TaskSpec, item_name: str, target: np.ndarray, appro
     """
     side, item, timing = task.arms, options.item(item_name), options.timing
     along = np.array([approach[0], approach[1], 0.0]) / np.linalg.norm(approach[:2])
-    waypoints = grasp_waypoints(sim, item, float(np.arctan2(along[1], along[0])), options)
+    waypoints = grasp_waypoints(sim, side, item, float(np.arctan2(along[1], along[0])), options)
     grasp_pos, grasp_rot = waypoints[-2].pos, waypoints[-2].rot
     offset = grasp_rot.T @ (sim.body_pos(item_name) - grasp_pos)
     held = (_bounding_points(sim, item_name) - grasp_pos) @ grasp_rot
