@@ -182,6 +182,20 @@ def test_generated_goals_flow_through_foam_eval(small_run, tmp_path):
     assert np.array_equal(first, ImaginedGoal(small_run).goal_for(env, 5)) and first.shape == (*SIZE, 3)
 
 
+def test_deploy_first_view_gets_an_imagined_goal(small_run):
+    """`foam deploy --goal generated:RUN` on a real arm hands the provider its first view."""
+    from types import SimpleNamespace
+
+    from foam.robot.deploy import _FirstView
+
+    frame = np.random.default_rng(0).integers(0, 256, (24, 32, 3), dtype=np.uint8)
+    view = _FirstView(SimpleNamespace(images={"head": frame}), "Open the cabinet top drawer", "xarm")
+    goal = make_goal_provider("generated", small_run).goal_for(view, 3)
+    expected = load_imaginer(small_run).generate(frame[None], ["Open the cabinet top drawer"],
+                                                 [generation_seed("Open the cabinet top drawer", 3)])[0]
+    np.testing.assert_array_equal(goal, expected)
+
+
 def test_training_on_imagined_goals_uses_them(small_run, episodes):
     from foam.data.episode import episode_files
     from foam.policy.language import InstructionTable

@@ -68,10 +68,13 @@ class ImaginedGoal(GoalProvider):
         from foam.goal.imagine.metrics import generation_seed
 
         base = env.unwrapped
-        key = (base.task.name, hashlib.sha256(base.initial_state.tobytes()).hexdigest())
+        # A benchmark env renders its head camera; a real robot's first view (foam deploy)
+        # only has the frame it observed.
+        first = base.render_camera(GOAL_CAMERA) if hasattr(base, "render_camera") else base.render()
+        state = getattr(base, "initial_state", None)
+        key = (base.task.name, hashlib.sha256((first if state is None else state).tobytes()).hexdigest())
         goal = self._cache.get_item(key)
         if goal is None:
-            first = base.render_camera(GOAL_CAMERA)
             instruction = base.task.instruction
             goal = self.imaginer().generate(first[None], [instruction], [generation_seed(instruction, seed)],
                                             self.steps)[0]
