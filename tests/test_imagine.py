@@ -266,6 +266,21 @@ def test_from_pretrained_fine_tunes_a_full_pix2pix_checkpoint(episodes, tmp_path
     assert goal.shape == (1, 16, 16, 3) and goal.dtype == np.uint8
 
 
+def test_generate_writes_the_input_size_and_is_seeded(small_run, tmp_path):
+    import imageio.v3 as iio
+
+    iio.imwrite(tmp_path / "first.png", np.random.default_rng(0).integers(0, 256, (30, 40, 3), dtype=np.uint8))
+    outputs = []
+    for name, seed in (("a", 1), ("b", 1), ("c", 2)):
+        assert main(["imagine", "generate", str(small_run), "--image", str(tmp_path / "first.png"),
+                     "--instruction", "Open the cabinet top drawer", "--out", str(tmp_path / f"{name}.png"),
+                     "--seed", str(seed), "--steps", "2"]) == 0
+        outputs.append(iio.imread(tmp_path / f"{name}.png"))
+    assert outputs[0].shape == (30, 40, 3)
+    np.testing.assert_array_equal(outputs[0], outputs[1])
+    assert not np.array_equal(outputs[0], outputs[2])
+
+
 def test_bad_inputs_are_one_line_errors(small_run, tmp_path, capsys):
     import imageio.v3 as iio
 

@@ -32,6 +32,7 @@ def cmd_imagine_train(args: argparse.Namespace) -> None:
 
 def cmd_imagine_generate(args: argparse.Namespace) -> None:
     from foam.cli import _atomic_png
+    from foam.data.dataset import resize_frames
     from foam.goal.imagine.model import load_imaginer
     from foam.goal.imagine.pairs import read_image
     from foam.goal.imagine.provider import resolve_checkpoint
@@ -40,10 +41,8 @@ def cmd_imagine_generate(args: argparse.Namespace) -> None:
     image = read_image(args.image)
     goal = model.generate(image[None], [args.instruction], [args.seed], args.steps,
                           args.image_guidance, args.text_guidance)[0]
-    if args.full_size:
-        from foam.data.dataset import resize_frames
-
-        goal = resize_frames(goal[None], image.shape[:2])[0]
+    # The interface promises the input's size; the model imagines at its own.
+    goal = resize_frames(goal[None], image.shape[:2])[0]
     _atomic_png(Path(args.out), goal)
     print(f"wrote {args.out} ({goal.shape[0]}x{goal.shape[1]})")
 
@@ -105,14 +104,13 @@ def add_imagine_parser(sub, parse_size) -> None:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_imagine_train)
 
-    p = imagine.add_parser("generate", help="imagine one goal image")
+    p = imagine.add_parser("generate", help="imagine one goal image (written at the input's size)")
     p.add_argument("checkpoint")
     p.add_argument("--image", required=True, help="the first frame (PNG/JPEG)")
     p.add_argument("--instruction", required=True)
     p.add_argument("--out", required=True, help="PNG to write")
     p.add_argument("--steps", type=int, default=None, help="sampling steps (default: the model's)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--full-size", action="store_true", help="resize the goal to the input's size")
     p.add_argument("--image-guidance", type=float, default=None, help="override the model's image guidance")
     p.add_argument("--text-guidance", type=float, default=None, help="override the model's text guidance")
     p.set_defaults(func=cmd_imagine_generate)
