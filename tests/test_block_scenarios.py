@@ -59,7 +59,7 @@ def _put_block(env, block, pos, yaw=0.0):
 def test_task_grids_and_instructions():
     assert len(select_tasks(["transfer_blocks"])) == 8
     assert len(select_tasks(["cover_markers"])) == 32
-    assert len(select_tasks(["block"])) == 40 and len(select_tasks(["dual_arm"])) == 8
+    assert len(select_tasks(["block"])) == 40 and len(select_tasks(["dual_arm"])) == 12
     transfer = get_task("transfer_right_yellow_block")
     assert transfer.instruction == "Transfer the right yellow block to the left arm"
     assert (transfer.category, transfer.arms, transfer["receiver"]) == ("dual_arm", "both", "left")

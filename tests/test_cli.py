@@ -10,7 +10,11 @@ from foam.cli import main
 def test_tasks_json(capsys):
     assert main(["tasks", "--json"]) == 0
     tasks = json.loads(capsys.readouterr().out)
-    assert len(tasks) == 58
+    assert len(tasks) == 86
+    categories = [task["category"] for task in tasks]
+    assert {c: categories.count(c) for c in set(categories)} == {
+        "dual_arm": 12, "block": 40, "cabinet": 14, "locker": 8, "others": 8, "unseen": 4}
+    assert len({task["instruction"] for task in tasks}) == 86
     assert {"name", "scenario", "category", "arms", "instruction"} <= set(tasks[0])
 
 

@@ -19,7 +19,7 @@ from foam.evaluate import (
     evaluate,
     resolve_checkpoint,
 )
-from foam.goal.providers import OracleGoal
+from foam.goal.providers import GoalProvider, OracleGoal
 from foam.policy.config import PolicyConfig, PolicyFeatures
 from foam.policy.language import EMBEDDING_DIM, InstructionTable
 from foam.policy.policy import FoamPolicy, NormalizationStats
@@ -50,6 +50,19 @@ def tiny_checkpoint(directory, policy="foam", instructions=True, cameras=("head"
         table = {task.instruction: vector for task, vector in zip(foam.tasks(), vectors)}
         InstructionTable(table).save(directory / INSTRUCTIONS_FILE)
     return directory
+
+
+class FlatGoal(GoalProvider):
+    """A grey goal image: unlike the oracle, it steps no env of its own, so ``actions`` holds
+    the evaluated env's actions only, whatever the oracle's cache holds."""
+
+    name = "flat"
+
+    def goal_for(self, env, seed):
+        return np.full((*SIZE, 3), 128, np.uint8)
+
+
+ACTIONS_ONLY = {**FAST, "goal": FlatGoal()}
 
 
 @pytest.fixture(scope="module")
@@ -99,30 +112,30 @@ def test_results_validate_with_per_episode_seeds_and_files(checkpoint, tmp_path)
 
 
 def test_same_seed_same_results_and_actions(checkpoint, tmp_path, actions):
-    evaluate(checkpoint, TASKS[:1], 2, tmp_path / "a", **FAST)
+    evaluate(checkpoint, TASKS[:1], 2, tmp_path / "a", **ACTIONS_ONLY)
     first = list(actions)
     actions.clear()
-    evaluate(checkpoint, TASKS[:1], 2, tmp_path / "b", **FAST)
+    evaluate(checkpoint, TASKS[:1], 2, tmp_path / "b", **ACTIONS_ONLY)
     assert (tmp_path / "a" / "results.json").read_text() == (tmp_path / "b" / "results.json").read_text()
     assert len(first) == len(actions) == 2 * FAST["max_steps"]
     for a, b in zip(first, actions):
         np.testing.assert_array_equal(a, b)
     # The policy is in the loop: another seed is another scene and other actions.
     actions.clear()
-    other = evaluate(checkpoint, TASKS[:1], 2, tmp_path / "c", seed=5, **FAST)
+    other = evaluate(checkpoint, TASKS[:1], 2, tmp_path / "c", seed=5, **ACTIONS_ONLY)
     assert [e["seed"] for e in other.results["tasks"][TASKS[0]]["episodes"]] == episode_seeds(5, 2)
     assert not np.array_equal(np.stack(first), np.stack(actions))
 
 
 def test_aggregation_settings_change_the_actions(checkpoint, tmp_path, actions):
-    evaluate(checkpoint, TASKS[:1], 1, tmp_path / "a", **FAST)
+    evaluate(checkpoint, TASKS[:1], 1, tmp_path / "a", **ACTIONS_ONLY)
     blended = np.stack(actions)
     actions.clear()
-    run = evaluate(checkpoint, TASKS[:1], 1, tmp_path / "b", agg_range=1, query_every=4, **FAST)
+    run = evaluate(checkpoint, TASKS[:1], 1, tmp_path / "b", agg_range=1, query_every=4, **ACTIONS_ONLY)
     assert run.results["config"]["agg_range"] == 1 and run.results["config"]["query_every"] == 4
     assert not np.array_equal(blended, np.stack(actions))
     with pytest.raises(ValueError, match="agg_range"):
-        evaluate(checkpoint, TASKS[:1], 1, tmp_path / "c", agg_range=0, **FAST)
+        evaluate(checkpoint, TASKS[:1], 1, tmp_path / "c", agg_range=0, **ACTIONS_ONLY)
 
 
 def test_bf16_autocast(checkpoint, tmp_path):

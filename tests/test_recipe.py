@@ -320,7 +320,7 @@ def test_evaluation_feeds_the_policy_what_training_fed_it(policy_name, recorded,
         assert np.array_equal(observation["images"][camera], episode.images[camera][0])
     if config.goal_image:
         assert np.array_equal(goal, episode.goal_image)
-    evaluated = roller.predict(observation, roller._episode_inputs(info.instruction, goal))
+    evaluated = roller.predict(observation, roller.episode_inputs(info.instruction, goal))
     roller.close()
     assert np.abs(evaluated - trained).max() < 1e-4
 
