@@ -12,7 +12,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import mujoco
 import numpy as np
 
 from foam.sim.expert import Plan
@@ -20,9 +19,9 @@ from foam.sim.handles import Sim
 from foam.sim.props import Basket, Item
 from foam.sim.sampling import PoseRange
 from foam.sim.scenario import Scenario, TaskSpec
-from foam.sim.scenarios.containers import (CONTAINER_SCENE, ContainerOptions, build_items, container_frame,
-                                           in_container, place_container, put_plan, put_progress, put_success,
-                                           sample_items)
+from foam.sim.scenarios.containers import (CONTAINER_SCENE, ContainerOptions, build_scene,
+                                           container_frame, container_progress, container_success,
+                                           put_plan, sample_scene)
 from foam.sim.scenarios.locker import LOCKER_ITEMS
 from foam.sim.scene import SceneConfig
 
@@ -44,27 +43,12 @@ class BasketOptions(ContainerOptions):
     drop_offset: tuple[float, float] = (0.0, 0.06)
     drop_gap: float = 0.03
 
+    @property
+    def container(self) -> Basket:
+        return self.basket
 
-def _build(spec: mujoco.MjSpec, options: BasketOptions, scene: SceneConfig) -> None:
-    build_items(spec, options)
-    options.basket.build(spec.worldbody)
-
-
-def _sample(sim: Sim, task: TaskSpec, options: BasketOptions, scene: SceneConfig, rng: np.random.Generator) -> None:
-    sample_items(sim, options, scene, rng)
-    place_container(sim, options.basket.name, options, scene, rng)
-
-
-def _inside(sim: Sim, task: TaskSpec, options: BasketOptions) -> bool:
-    return options.basket.volume().contains(in_container(sim, task["object"], options.basket.name))
-
-
-def _success(sim: Sim, task: TaskSpec, options: BasketOptions, scene: SceneConfig) -> bool:
-    return put_success(sim, task["object"], _inside(sim, task, options), options)
-
-
-def _progress(sim: Sim, task: TaskSpec, options: BasketOptions, scene: SceneConfig) -> int:
-    return put_progress(sim, task, task["object"], _inside(sim, task, options), options)
+    def target_volume(self, task: TaskSpec):
+        return self.basket.volume()
 
 
 def _plan(sim: Sim, task: TaskSpec, options: BasketOptions, scene: SceneConfig) -> Plan:
@@ -76,6 +60,6 @@ def _plan(sim: Sim, task: TaskSpec, options: BasketOptions, scene: SceneConfig) 
 SCENARIOS = (
     Scenario(name="basket", category="others", grid={"object": tuple(item.name for item in LOCKER_ITEMS)},
              task_name="put_{object}_into_basket", instruction="Put the {object} into the basket", arms="left",
-             options=BasketOptions(), scene=CONTAINER_SCENE, build=_build, sample=_sample, success=_success,
-             progress=_progress, plan=_plan),
+             options=BasketOptions(), scene=CONTAINER_SCENE, build=build_scene, sample=sample_scene,
+             success=container_success, progress=container_progress, plan=_plan),
 )

@@ -130,21 +130,42 @@ class ContainerOptions:
                 return item
         raise ValueError(f"no object {name!r} in this scene; it has {[item.name for item in self.items]}")
 
+    @property
+    def container(self):
+        """The container prop (``name``, ``build``); each scenario's options name their own."""
+        raise NotImplementedError
 
-def build_items(spec: mujoco.MjSpec, options: ContainerOptions) -> None:
+    def target_volume(self, task: TaskSpec):
+        """The volume, in the container's frame, the task's object must end in."""
+        raise NotImplementedError
+
+
+def build_scene(spec: mujoco.MjSpec, options: ContainerOptions, scene: SceneConfig) -> None:
+    """The objects and the container: the ``build`` of every container scenario."""
     for item in options.items:
         item.build(spec.worldbody)
+    options.container.build(spec.worldbody)
 
 
-def sample_items(sim: Sim, options: ContainerOptions, scene: SceneConfig, rng: np.random.Generator) -> None:
+def sample_scene(sim: Sim, task: TaskSpec, options: ContainerOptions, scene: SceneConfig,
+                 rng: np.random.Generator) -> None:
+    """The objects in their cluster, the container at a sampled pose."""
     for item, (xy, yaw) in zip(options.items, options.cluster.sample(rng, len(options.items))):
         sim.set_free_pose(item.joint, np.array([*xy, scene.surface_height + item.rest_height]), yaw_quat(yaw))
-
-
-def place_container(sim: Sim, name: str, options: ContainerOptions, scene: SceneConfig,
-                    rng: np.random.Generator) -> None:
     xy, yaw = options.placement.sample(rng)
-    sim.set_mocap_pose(name, np.array([*xy, scene.surface_height]), yaw_quat(yaw))
+    sim.set_mocap_pose(options.container.name, np.array([*xy, scene.surface_height]), yaw_quat(yaw))
+
+
+def _inside(sim: Sim, task: TaskSpec, options: ContainerOptions) -> bool:
+    return options.target_volume(task).contains(in_container(sim, task["object"], options.container.name))
+
+
+def container_success(sim: Sim, task: TaskSpec, options: ContainerOptions, scene: SceneConfig) -> bool:
+    return put_success(sim, task["object"], _inside(sim, task, options), options)
+
+
+def container_progress(sim: Sim, task: TaskSpec, options: ContainerOptions, scene: SceneConfig) -> int:
+    return put_progress(sim, task, task["object"], _inside(sim, task, options), options)
 
 
 def container_frame(sim: Sim, name: str) -> tuple[np.ndarray, np.ndarray]:

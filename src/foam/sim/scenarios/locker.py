@@ -17,7 +17,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import mujoco
 import numpy as np
 
 from foam.sim.expert import Plan
@@ -25,9 +24,9 @@ from foam.sim.handles import Sim
 from foam.sim.props import BLACK_STAPLER, CAMERA, GREEN_STAPLER, HAMMER, Item, Locker
 from foam.sim.sampling import PoseRange
 from foam.sim.scenario import Scenario, TaskSpec
-from foam.sim.scenarios.containers import (CONTAINER_SCENE, ContainerOptions, build_items, container_frame,
-                                           in_container, place_container, put_plan, put_progress, put_success,
-                                           sample_items)
+from foam.sim.scenarios.containers import (CONTAINER_SCENE, ContainerOptions, build_scene,
+                                           container_frame, container_progress, container_success,
+                                           put_plan, sample_scene)
 from foam.sim.scene import SceneConfig
 
 LOCKER_ITEMS: tuple[Item, ...] = (HAMMER, CAMERA, GREEN_STAPLER, BLACK_STAPLER)
@@ -54,28 +53,12 @@ class LockerOptions(ContainerOptions):
     drop_gap: float = 0.006
     release_margin: float | None = 0.04
 
+    @property
+    def container(self) -> Locker:
+        return self.locker
 
-def _build(spec: mujoco.MjSpec, options: LockerOptions, scene: SceneConfig) -> None:
-    build_items(spec, options)
-    options.locker.build(spec.worldbody)
-
-
-def _sample(sim: Sim, task: TaskSpec, options: LockerOptions, scene: SceneConfig, rng: np.random.Generator) -> None:
-    sample_items(sim, options, scene, rng)
-    place_container(sim, options.locker.name, options, scene, rng)
-
-
-def _inside(sim: Sim, task: TaskSpec, options: LockerOptions) -> bool:
-    local = in_container(sim, task["object"], options.locker.name)
-    return options.locker.layer_volume(task["layer"]).contains(local)
-
-
-def _success(sim: Sim, task: TaskSpec, options: LockerOptions, scene: SceneConfig) -> bool:
-    return put_success(sim, task["object"], _inside(sim, task, options), options)
-
-
-def _progress(sim: Sim, task: TaskSpec, options: LockerOptions, scene: SceneConfig) -> int:
-    return put_progress(sim, task, task["object"], _inside(sim, task, options), options)
+    def target_volume(self, task: TaskSpec):
+        return self.locker.layer_volume(task["layer"])
 
 
 def _plan(sim: Sim, task: TaskSpec, options: LockerOptions, scene: SceneConfig) -> Plan:
@@ -90,6 +73,6 @@ SCENARIOS = (
     Scenario(name="locker", category="locker",
              grid={"layer": LAYERS, "object": tuple(item.name for item in LOCKER_ITEMS)},
              task_name="put_{object}_on_locker_{layer}_layer", instruction="Put the {object} on the locker {layer} layer",
-             arms="left", options=LockerOptions(), scene=CONTAINER_SCENE, build=_build, sample=_sample,
-             success=_success, progress=_progress, plan=_plan),
+             arms="left", options=LockerOptions(), scene=CONTAINER_SCENE, build=build_scene, sample=sample_scene,
+             success=container_success, progress=container_progress, plan=_plan),
 )

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import mujoco
 import numpy as np
 
 from foam.sim.expert import Plan
@@ -20,9 +19,9 @@ from foam.sim.handles import Sim
 from foam.sim.props import APPLE, DUCK, PIG, TEAPOT, Item, Pan
 from foam.sim.sampling import PoseRange
 from foam.sim.scenario import Scenario, TaskSpec
-from foam.sim.scenarios.containers import (CONTAINER_SCENE, ContainerOptions, ItemCluster, build_items,
-                                           container_frame, in_container, place_container, put_plan, put_progress,
-                                           put_success, sample_items)
+from foam.sim.scenarios.containers import (CONTAINER_SCENE, ContainerOptions, ItemCluster, build_scene,
+                                           container_frame, container_progress, container_success,
+                                           put_plan, sample_scene)
 from foam.sim.scene import SceneConfig
 
 PAN_ITEMS: tuple[Item, ...] = (DUCK, APPLE, PIG, TEAPOT)
@@ -51,27 +50,12 @@ class PanOptions(ContainerOptions):
     drop_offset: tuple[float, float] = (0.0, 0.02)
     drop_gap: float = 0.01
 
+    @property
+    def container(self) -> Pan:
+        return self.pan
 
-def _build(spec: mujoco.MjSpec, options: PanOptions, scene: SceneConfig) -> None:
-    build_items(spec, options)
-    options.pan.build(spec.worldbody)
-
-
-def _sample(sim: Sim, task: TaskSpec, options: PanOptions, scene: SceneConfig, rng: np.random.Generator) -> None:
-    sample_items(sim, options, scene, rng)
-    place_container(sim, options.pan.name, options, scene, rng)
-
-
-def _inside(sim: Sim, task: TaskSpec, options: PanOptions) -> bool:
-    return options.pan.volume().contains(in_container(sim, task["object"], options.pan.name))
-
-
-def _success(sim: Sim, task: TaskSpec, options: PanOptions, scene: SceneConfig) -> bool:
-    return put_success(sim, task["object"], _inside(sim, task, options), options)
-
-
-def _progress(sim: Sim, task: TaskSpec, options: PanOptions, scene: SceneConfig) -> int:
-    return put_progress(sim, task, task["object"], _inside(sim, task, options), options)
+    def target_volume(self, task: TaskSpec):
+        return self.pan.volume()
 
 
 def _plan(sim: Sim, task: TaskSpec, options: PanOptions, scene: SceneConfig) -> Plan:
@@ -85,6 +69,6 @@ def _plan(sim: Sim, task: TaskSpec, options: PanOptions, scene: SceneConfig) -> 
 SCENARIOS = (
     Scenario(name="pan", category="others", grid={"object": tuple(item.name for item in PAN_ITEMS)},
              task_name="put_{object}_into_pan", instruction="Put the {object} into the pan", arms="left",
-             options=PanOptions(), scene=CONTAINER_SCENE, build=_build, sample=_sample, success=_success,
-             progress=_progress, plan=_plan),
+             options=PanOptions(), scene=CONTAINER_SCENE, build=build_scene, sample=sample_scene,
+             success=container_success, progress=container_progress, plan=_plan),
 )
