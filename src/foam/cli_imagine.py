@@ -35,9 +35,8 @@ def cmd_imagine_generate(args: argparse.Namespace) -> None:
     from foam.data.dataset import resize_frames
     from foam.goal.imagine.model import load_imaginer
     from foam.goal.imagine.pairs import read_image
-    from foam.goal.imagine.provider import resolve_checkpoint
 
-    model = load_imaginer(resolve_checkpoint(args.checkpoint))
+    model = load_imaginer(args.checkpoint)
     image = read_image(args.image)
     goal = model.generate(image[None], [args.instruction], [args.seed], args.steps,
                           args.image_guidance, args.text_guidance)[0]

@@ -91,14 +91,11 @@ def evaluate_imagination(checkpoint: str | Path, data: Sequence[str | Path], *, 
                          grid: str | Path | None = None, grid_rows: int = 6) -> dict[str, Any]:
     """Scores of the model and the two baselines on the episodes of ``data`` the checkpoint did
     not train on (its ``split.json``); ``grid`` also writes a (first, imagined, true) PNG."""
-    from foam.goal.imagine.model import load_imaginer
+    from foam.goal.imagine.model import load_imaginer, resolve_checkpoint
     from foam.goal.imagine.pairs import load_pairs
     from foam.goal.imagine.training import SPLIT_FILE
-    from foam.train_io import last_checkpoint
 
-    checkpoint = Path(checkpoint)
-    if not (checkpoint / SPLIT_FILE).exists() and (checkpoint / "checkpoints").is_dir():
-        checkpoint = last_checkpoint(checkpoint) or checkpoint
+    checkpoint = resolve_checkpoint(checkpoint)
     model = load_imaginer(checkpoint)
     trained = set(json.loads((checkpoint / SPLIT_FILE).read_text())["train"])
     pairs = load_pairs(data, model.config.image_size)

@@ -64,6 +64,19 @@ def drop_conditioning(sources: torch.Tensor, text: torch.Tensor, null_text: torc
     return sources, text
 
 
+def denoising_loss(denoise, scheduler, sources: torch.Tensor, targets: torch.Tensor, text: torch.Tensor,
+                   generator: torch.Generator) -> torch.Tensor:
+    """InstructPix2Pix's objective: noise the goal at a random timestep, predict the noise (or
+    the velocity) from it and the first frame concatenated; ``denoise(sample, t, text)``."""
+    noise = torch.randn(targets.shape, generator=generator)
+    timesteps = torch.randint(0, scheduler.config.num_train_timesteps, (len(targets),), generator=generator)
+    noisy = scheduler.add_noise(targets, noise, timesteps)
+    prediction = denoise(torch.cat([noisy, sources], 1), timesteps, text).float()
+    wanted = noise if scheduler.config.prediction_type == "epsilon" else \
+        scheduler.get_velocity(targets, noise, timesteps)
+    return F.mse_loss(prediction, wanted)
+
+
 class SmallImaginer(torch.nn.Module):
     """The from-scratch model (see the module docstring)."""
 
@@ -156,13 +169,7 @@ class SmallImaginer(torch.nn.Module):
             return F.l1_loss(self._unet(sources, timesteps, text).float(), targets)
         sources, text = drop_conditioning(sources, text, torch.zeros_like(text[:1]),
                                           self.config.conditioning_dropout, generator)
-        noise = torch.randn(targets.shape, generator=generator)
-        timesteps = torch.randint(0, self.config.train_timesteps, (len(targets),), generator=generator)
-        noisy = self.scheduler.add_noise(targets, noise, timesteps)
-        prediction = self._unet(torch.cat([noisy, sources], 1), timesteps, text).float()
-        wanted = noise if self.config.prediction == "epsilon" else \
-            self.scheduler.get_velocity(targets, noise, timesteps)
-        return F.mse_loss(prediction, wanted)
+        return denoising_loss(self._unet, self.scheduler, sources, targets, text, generator)
 
     @torch.no_grad()
     def generate(self, images: np.ndarray, instructions: Sequence[str], seeds: Sequence[int],
@@ -262,14 +269,8 @@ class PretrainedImaginer(torch.nn.Module):
              generator: torch.Generator) -> torch.Tensor:
         sources, text = drop_conditioning(sources, text, self.encode_text([""]),
                                           self.config.conditioning_dropout, generator)
-        noise = torch.randn(targets.shape, generator=generator)
-        timesteps = torch.randint(0, self.scheduler.config.num_train_timesteps, (len(targets),),
-                                  generator=generator)
-        noisy = self.scheduler.add_noise(targets, noise, timesteps)
-        prediction = self.unet(torch.cat([noisy, sources], 1), timesteps, text).sample.float()
-        wanted = noise if self.scheduler.config.prediction_type == "epsilon" else \
-            self.scheduler.get_velocity(targets, noise, timesteps)
-        return F.mse_loss(prediction, wanted)
+        return denoising_loss(lambda x, t, c: self.unet(x, t, c).sample, self.scheduler, sources, targets,
+                              text, generator)
 
     @torch.no_grad()
     def generate(self, images: np.ndarray, instructions: Sequence[str], seeds: Sequence[int],
@@ -318,13 +319,25 @@ def read_config(directory: Path) -> ImagineConfig:
         return ImagineConfig.from_dict(json.loads(path.read_text()))
 
 
+def resolve_checkpoint(model: str | Path) -> Path:
+    """A checkpoint folder, or a training folder's ``checkpoints/last``, checked (a missing,
+    damaged or foreign folder is a one-line error)."""
+    from foam import evaluate
+
+    path = Path(model)
+    if not path.exists():
+        raise InputFileError(path, "does not exist", "give a `foam imagine train` output folder or checkpoint")
+    try:
+        path = evaluate.resolve_checkpoint(path)  # the policy runs' layout: checkpoints/last
+    except FileNotFoundError:
+        pass  # read_config names the folder as no imagination checkpoint
+    read_config(path)
+    return path.resolve()
+
+
 def load_imaginer(directory: str | Path) -> Imaginer:
     """A checkpoint folder, or a training folder (its ``checkpoints/last``)."""
-    from foam.train_io import last_checkpoint
-
-    directory = Path(directory)
-    if not (directory / CONFIG_FILE).exists() and (directory / "checkpoints").is_dir():
-        directory = last_checkpoint(directory) or directory
+    directory = resolve_checkpoint(directory)
     config = read_config(directory)
     kind = PretrainedImaginer if config.pretrained is not None else SmallImaginer
     model = kind.load(directory, config)

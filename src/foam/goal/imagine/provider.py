@@ -16,21 +16,6 @@ GOAL_CAMERA = "head"
 IMAGINED_DIRNAME = "imagined"
 
 
-def resolve_checkpoint(model: str | Path) -> Path:
-    """A checkpoint folder, or a training folder's ``checkpoints/last``; one-line error otherwise."""
-    from foam.errors import InputFileError
-    from foam.goal.imagine.model import CONFIG_FILE, read_config
-    from foam.train_io import last_checkpoint
-
-    path = Path(model)
-    if not path.exists():
-        raise InputFileError(path, "does not exist", "give a `foam imagine train` output folder or checkpoint")
-    if not (path / CONFIG_FILE).exists() and (path / "checkpoints").is_dir():
-        path = last_checkpoint(path) or path
-    read_config(path)  # a damaged or foreign folder fails here, before any rollout
-    return path.resolve()
-
-
 class ImaginedGoal(GoalProvider):
     """One goal per episode, imagined from its first head frame and its instruction.
 
@@ -42,6 +27,8 @@ class ImaginedGoal(GoalProvider):
     name = "generated"
 
     def __init__(self, model: str | Path, steps: int | None = None, cache_size: int = 64):
+        from foam.goal.imagine.model import resolve_checkpoint
+
         self.model = resolve_checkpoint(model)
         self.steps = steps
         self.cache_size = int(cache_size)
@@ -107,6 +94,8 @@ class ImaginedGoals:
     """
 
     def __init__(self, model: str | Path, steps: int | None = None):
+        from foam.goal.imagine.model import resolve_checkpoint
+
         self.model = resolve_checkpoint(model)
         self.steps = steps
         digest = hashlib.sha256()

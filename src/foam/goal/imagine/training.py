@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import shutil
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -37,6 +38,7 @@ from foam.train_io import (
     replace_dir,
     save_optimizer,
     step_name,
+    truncate_log,
 )
 
 logger = logging.getLogger(__name__)
@@ -76,10 +78,7 @@ def _save_checkpoint(out: Path, model: Imaginer, step: int, optimizer: torch.opt
     checkpoints = out / CHECKPOINTS_DIR
     final = checkpoints / step_name(step)
     temp = checkpoints / f".{step_name(step)}.tmp"
-    if temp.exists():
-        import shutil
-
-        shutil.rmtree(temp)
+    shutil.rmtree(temp, ignore_errors=True)
     (temp / STATE_DIR).mkdir(parents=True)
     model.save(temp)
     (temp / SPLIT_FILE).write_text(json.dumps(split, indent=1) + "\n")
@@ -198,9 +197,7 @@ def train_imagination(
         with reading_state(checkpoint / STATE_DIR / NOISE_RNG_FILE):
             noise.set_state(load_file(checkpoint / STATE_DIR / NOISE_RNG_FILE)["state"])
         batches.bit_generator.state = state["batches"]
-    if start_step and (out / "train_log.jsonl").exists():
-        from foam.train_io import truncate_log
-
+    if start_step:
         truncate_log(out / "train_log.jsonl", start_step)
 
     model.unet.train()
