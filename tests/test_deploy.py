@@ -60,20 +60,6 @@ def checkpoint(tmp_path_factory):
     return out
 
 
-@pytest.fixture
-def actions(monkeypatch):
-    """Every action the simulator executes, in order."""
-    taken = []
-    step = FoamEnv.step
-
-    def recording(self, action):
-        taken.append(np.array(action))
-        return step(self, action)
-
-    monkeypatch.setattr(FoamEnv, "step", recording)
-    return taken
-
-
 def test_deploy_on_sim_gives_the_actions_of_eval_from_the_same_state(checkpoint, tmp_path, actions, capsys):
     import imageio.v3 as iio
 

@@ -70,20 +70,6 @@ def checkpoint(tmp_path_factory):
     return tiny_checkpoint(tmp_path_factory.mktemp("ckpt"))
 
 
-@pytest.fixture
-def actions(monkeypatch):
-    """Every action the envs of this process execute, in order."""
-    taken = []
-    step = FoamEnv.step
-
-    def recording(self, action):
-        taken.append(np.array(action))
-        return step(self, action)
-
-    monkeypatch.setattr(FoamEnv, "step", recording)
-    return taken
-
-
 def test_results_validate_with_per_episode_seeds_and_files(checkpoint, tmp_path):
     run = evaluate(checkpoint, TASKS, 2, tmp_path, **{**FAST, "videos": 1})
     results = json.loads((tmp_path / "results.json").read_text())
