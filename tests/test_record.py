@@ -86,3 +86,40 @@ def test_killed_recording_leaves_no_whole_looking_file_and_resume_completes(tmp_
     subprocess.run(command[:-4] + ["--out", str(clean), "--size", "24x32"], env=env, check=True,
                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     _assert_same(_arrays(killed_dir), _arrays(clean))
+
+
+def test_record_option_reaches_the_scene_and_the_metadata(tmp_path):
+    from foam.cli import main
+    from foam.sim.scenarios.pick_blocks import block_name
+
+    out = tmp_path / "shuffled"
+    assert main(["record", TASK, "--episodes", "3", "--out", str(out), "--size", "24x32",
+                 "--option", "shuffle_colours=true", "--option", "lift_height=0.05"]) == 0
+    episodes = [read_episode(path) for path in sorted(out.glob("*.hdf5"))]
+    assert [e.extras["scenario_options"] for e in episodes] == ['{"lift_height": 0.05, "shuffle_colours": true}'] * 3
+    # The fixed layout keeps red and blue on the same side of each cluster (ys above yellow's
+    # and green's); shuffled, which two colours share a side changes from episode to episode.
+    import foam
+
+    env = foam.make(TASK, image_size=(24, 32))
+    pairs = []
+    for episode in episodes:
+        env.reset(options={"initial_state": episode.initial_state})
+        y = {c: env.unwrapped.sim.body_pos(block_name("left", c))[1] for c in ("red", "yellow", "blue", "green")}
+        pairs.append(frozenset(sorted(y, key=y.get)[2:]))
+    assert len(set(pairs)) > 1, pairs
+    env.reset(seed=0)
+    y = {c: env.unwrapped.sim.body_pos(block_name("left", c))[1] for c in ("red", "yellow", "blue", "green")}
+    assert frozenset(sorted(y, key=y.get)[2:]) == {"red", "blue"}  # default layout, for contrast
+
+
+def test_record_refuses_an_unknown_option_before_writing(tmp_path, capsys):
+    from foam.cli import main
+
+    assert main(["record", TASK, "--episodes", "1", "--out", str(tmp_path / "x"), "--size", "24x32",
+                 "--option", "shuffle_colors=true"]) == 2
+    error = capsys.readouterr().err
+    assert "bad option for scenario 'pick_blocks'" in error and "shuffle_colours" in error and error.count("\n") == 1
+    assert not (tmp_path / "x").exists()
+    assert main(["record", TASK, "--episodes", "1", "--out", str(tmp_path / "x"), "--option", "shuffle"]) == 2
+    assert "--option 'shuffle' is not KEY=VALUE" in capsys.readouterr().err

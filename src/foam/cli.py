@@ -7,6 +7,7 @@ import json
 import os
 import sys
 import time
+from typing import Any
 from pathlib import Path
 
 
@@ -94,9 +95,10 @@ def cmd_record(args: argparse.Namespace) -> None:
     from foam.sim.registry import select_tasks
 
     tasks = [t.name for t in select_tasks(args.task)]
+    options = dict(_key_value(item, "--option", "shuffle_colours=true") for item in args.option)
     summary = record(tasks, args.episodes, args.out, seed=args.seed, image_size=args.size,
                      cameras=tuple(args.cameras.split(",")), workers=args.workers, max_attempts=args.max_attempts,
-                     codec=args.codec)
+                     options=options, codec=args.codec)
     if args.json:
         print(json.dumps(summary.to_dict()))
         return
@@ -149,21 +151,25 @@ def cmd_policy_info(args: argparse.Namespace) -> None:
           f"{info['inference_params'] / 1e6:.2f} M at inference")
 
 
+def _key_value(item: str, flag: str, example: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` with a JSON value (numbers, true/false, lists, null); not JSON: a string."""
+    key, sep, text = item.partition("=")
+    if not sep or not key:
+        raise UsageError(f"{flag} {item!r} is not KEY=VALUE, e.g. {flag} {example}")
+    try:
+        return key, json.loads(text)
+    except json.JSONDecodeError:
+        return key, text
+
+
 def parse_overrides(items: list[str]) -> dict:
     """``["image_shift=4", "features.crop=[0.2,0.1,0.6,0.8]"]`` -> PolicyConfig overrides.
 
-    Values are JSON (numbers, true/false, lists, null); anything that is not JSON is a string.
     ``features.X`` sets a PolicyFeatures field.
     """
     overrides: dict = {}
     for item in items:
-        key, sep, text = item.partition("=")
-        if not sep or not key:
-            raise UsageError(f"--set {item!r} is not KEY=VALUE, e.g. --set image_shift=4")
-        try:
-            value = json.loads(text)
-        except json.JSONDecodeError:
-            value = text
+        key, value = _key_value(item, "--set", "image_shift=4")
         target = overrides
         *parents, name = key.split(".")
         if parents not in ([], ["features"]):
@@ -290,6 +296,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cameras", default="head", help="comma-separated cameras (default head)")
     p.add_argument("--workers", type=int, default=1, help="parallel processes")
     p.add_argument("--max-attempts", type=int, default=10, help="expert tries per episode before failing")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario option for every task (JSON value), repeatable: "
+                        "--option shuffle_colours=true; kept in each episode's metadata")
     p.add_argument("--codec", default="zstd", choices=["zstd", "gzip"],
                    help="image compression: zstd (fast; plain h5py needs `import hdf5plugin`) or gzip (portable)")
     p.add_argument("--json", action="store_true")

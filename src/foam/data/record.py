@@ -9,6 +9,7 @@ file that looks whole, and re-running the command skips the files already there.
 
 from __future__ import annotations
 
+import json
 import multiprocessing
 import os
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -120,11 +121,17 @@ def record_one(job: RecordJob) -> RecordOutcome:
         episode = Episode(task=task.name, instruction=task.instruction, scenario=task.scenario,
                           category=task.category, seed=seed, fps=50, qpos=np.stack(qpos), qvel=np.stack(qvel),
                           action=np.stack(actions), initial_state=initial_state, images=images,
-                          extras={"attempt": attempt, "steps_to_success": int(result.steps_to_success)})
+                          extras={"attempt": attempt, "steps_to_success": int(result.steps_to_success),
+                                  **({"scenario_options": json.dumps(dict(job.options))} if job.options else {})})
         job.path.parent.mkdir(parents=True, exist_ok=True)
         write_episode(job.path, episode, codec=job.codec, overwrite=True)
         return RecordOutcome(task.name, job.index, job.path, seed, attempt + 1, failed)
     return RecordOutcome(task.name, job.index, None, None, job.max_attempts, failed)
+
+
+def _hashable(value):
+    """JSON lists as tuples: options key the per-process env cache, and dataclasses hold tuples."""
+    return tuple(_hashable(v) for v in value) if isinstance(value, list) else value
 
 
 def _is_complete(path: Path) -> bool:
@@ -153,6 +160,12 @@ def record(tasks: list[str], episodes: int, out: str | Path, seed: int = 0, imag
         raise ValueError(f"--episodes must be between 1 and {MAX_EPISODES_PER_TASK}, got {episodes}")
     if max_attempts < 1:
         raise ValueError(f"max_attempts must be at least 1, got {max_attempts}")
+    from foam.sim.env import scenario_options
+    from foam.sim.registry import get_scenario, get_task
+
+    options = {key: _hashable(value) for key, value in (options or {}).items()}
+    for scenario in {get_task(task).scenario for task in tasks}:
+        scenario_options(get_scenario(scenario), options)  # an unknown option fails before anything is written
     started = time.time()
     out = Path(out)
     jobs, skipped = [], 0
@@ -165,7 +178,7 @@ def record(tasks: list[str], episodes: int, out: str | Path, seed: int = 0, imag
             for stale in path.parent.glob(f".{path.name}.*.tmp"):
                 stale.unlink()  # left by a recorder that was killed mid-write
             jobs.append(RecordJob(task, index, seed, path, tuple(image_size), tuple(cameras), max_attempts, max_steps,
-                                  tuple(sorted((options or {}).items())), codec))
+                                  tuple(sorted(options.items())), codec))
     attempts = {task: 0 for task in tasks}
     successes = {task: 0 for task in tasks}
     written = 0

@@ -13,11 +13,24 @@ import numpy as np
 from foam.sim.handles import Sim
 from foam.sim.registry import get_scenario, get_task
 from foam.sim.render import CameraRenderer
+from foam.sim.scenario import Scenario
 from foam.sim.robot import ACTION_DIM, ARM_DOF, ARMS, PER_ARM
 from foam.sim.scene import CONTROL_HZ, SUBSTEPS, WRIST_CAMERAS, SceneConfig, compiled_model
 
 STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 
+
+
+def scenario_options(scenario: Scenario, overrides: dict[str, Any] | None) -> Any:
+    """The scenario's default options with ``overrides`` (field name -> value) applied.
+
+    Raises ValueError naming the scenario and its known options for an unknown field.
+    """
+    try:
+        return dataclasses.replace(scenario.options, **(overrides or {}))
+    except TypeError as error:
+        known = [f.name for f in dataclasses.fields(scenario.options)]
+        raise ValueError(f"bad option for scenario {scenario.name!r} ({error}); known options: {known}") from None
 
 class FoamEnv(gym.Env):
     """A FoAM benchmark task.
@@ -44,11 +57,7 @@ class FoamEnv(gym.Env):
         if any(camera in WRIST_CAMERAS for camera in cameras) and not self.scene.wrist_cameras:
             # Asking for a wrist camera is asking for the scene that has it (no physics change).
             self.scene = dataclasses.replace(self.scene, wrist_cameras=True)
-        try:
-            self.options = dataclasses.replace(self.scenario.options, **(options or {}))
-        except TypeError as error:
-            known = [f.name for f in dataclasses.fields(self.scenario.options)]
-            raise ValueError(f"bad option for scenario {self.scenario.name!r} ({error}); known options: {known}") from None
+        self.options = scenario_options(self.scenario, options)
         self.image_size = (int(image_size[0]), int(image_size[1]))
         self.cameras = tuple(cameras)
         self.max_steps = int(max_steps)
