@@ -32,6 +32,7 @@ def scenario_options(scenario: Scenario, overrides: dict[str, Any] | None) -> An
         known = [f.name for f in dataclasses.fields(scenario.options)]
         raise ValueError(f"bad option for scenario {scenario.name!r} ({error}); known options: {known}") from None
 
+
 class FoamEnv(gym.Env):
     """A FoAM benchmark task.
 
