@@ -144,3 +144,14 @@ def test_outside_the_pan_but_touching_it_is_not_success():
                    for c in env.sim.data.contact[:env.sim.data.ncon])
     assert touching, "the constructed near miss must touch the pan"
     assert not _success(env) and _progress(env) < 3
+
+
+def test_options_find_their_items_by_name_and_name_the_ones_there_are():
+    from foam.sim.scenarios.locker import LockerOptions
+    from foam.sim.scenarios.put_in_drawer import PutInDrawerOptions
+
+    for options in (LockerOptions(), PutInDrawerOptions()):
+        names = [item.name for item in options.items]
+        assert [options.item(name).name for name in names] == names
+        with pytest.raises(ValueError, match=f"no object 'anvil'.*{names[0]}"):
+            options.item("anvil")

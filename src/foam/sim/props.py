@@ -306,6 +306,14 @@ class Item:
         return pos + mat @ np.array(self.grasp.point), object_yaw + self.grasp.yaw
 
 
+def find_item(items: tuple[Item, ...], name: str) -> Item:
+    """The item called ``name``; ValueError listing the names there are."""
+    for item in items:
+        if item.name == name:
+            return item
+    raise ValueError(f"no object {name!r} in this scene; it has {[item.name for item in items]}")
+
+
 def _bottle(name: str, body_rgba: tuple[float, float, float, float], cap_rgba: tuple[float, float, float, float],
             radius: float, length: float, mass: float) -> Item:
     """A bottle ``length`` long lying on its side along x, neck and cap towards +x: a capsule

@@ -24,7 +24,7 @@ import numpy as np
 from foam.sim.expert import Plan, Waypoint
 from foam.sim.handles import Sim
 from foam.sim.ik import ArmIK, IKConfig, forward_tcp
-from foam.sim.props import Item, yaw_quat
+from foam.sim.props import Item, find_item, yaw_quat
 from foam.sim.sampling import PoseRange, Range, uniform
 from foam.sim.scenario import TaskSpec
 from foam.sim.scene import SceneConfig, TableConfig
@@ -125,10 +125,7 @@ class ContainerOptions:
                                                           retreat=30, home=70))
 
     def item(self, name: str) -> Item:
-        for item in self.items:
-            if item.name == name:
-                return item
-        raise ValueError(f"no object {name!r} in this scene; it has {[item.name for item in self.items]}")
+        return find_item(self.items, name)
 
     @property
     def container(self):

@@ -19,7 +19,7 @@ import numpy as np
 
 from foam.sim.expert import Plan, Waypoint
 from foam.sim.handles import Sim
-from foam.sim.props import APPLE, BANANA, BLUE_BOTTLE, GREEN_BOTTLE, Item, yaw_quat
+from foam.sim.props import APPLE, BANANA, BLUE_BOTTLE, GREEN_BOTTLE, Item, find_item, yaw_quat
 from foam.sim.robot import ARMS, mount_pos
 from foam.sim.sampling import PoseRange, Range, uniform
 from foam.sim.scenario import Scenario, TaskSpec
@@ -77,10 +77,7 @@ class PutInDrawerOptions(CabinetOptions):
                                                           retreat=30, home=70))
 
     def item(self, name: str) -> Item:
-        for item in self.items:
-            if item.name == name:
-                return item
-        raise ValueError(f"no object {name!r} in this scenario's items {[i.name for i in self.items]}")
+        return find_item(self.items, name)
 
 
 def build_scene(spec: mujoco.MjSpec, options: PutInDrawerOptions, scene: SceneConfig) -> None:
