@@ -215,6 +215,17 @@ def test_write_results(results, tmp_path):
     assert sorted(p.name for p in json_path.parent.iterdir()) == ["results.json", "results.md"]
 
 
+def test_written_files_get_the_permissions_of_a_plain_write(results, tmp_path):
+    # The temporary file behind an atomic write is 0600; renamed as it is, a results file or a
+    # plot would be unreadable to the group and other users.
+    plain = tmp_path / "plain.txt"
+    plain.write_text("x")
+    json_path, md_path = write_results(results, tmp_path / "eval")
+    png = plot_category_bars(results, tmp_path / "categories.png")
+    for path in (json_path, md_path, png):
+        assert path.stat().st_mode & 0o777 == plain.stat().st_mode & 0o777
+
+
 def test_write_results_stem(results, tmp_path):
     json_path, md_path = write_results(results, tmp_path, stem="results_snatch")
     assert (json_path.name, md_path.name) == ("results_snatch.json", "results_snatch.md")

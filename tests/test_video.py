@@ -88,6 +88,9 @@ def test_writes_mp4_padded_to_even_size(tmp_path):
         # Lossy, chroma-subsampled: compare the inside of the frame, loosely.
         assert np.abs(frame[8:-8, 8:-8].astype(int) - colour).mean() < 12
     assert sorted(p.name for p in path.parent.iterdir()) == ["rollout.mp4"]
+    plain = tmp_path / "plain.txt"
+    plain.write_text("x")
+    assert path.stat().st_mode & 0o777 == plain.stat().st_mode & 0o777  # not the temp file's 0600
 
 
 def test_writes_composed_rollout_frames(tmp_path):

@@ -8,7 +8,6 @@ Both serve the evaluator's rollout videos and the data viewer.
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -17,6 +16,8 @@ import imageio_ffmpeg
 import numpy as np
 from numpy.typing import NDArray
 from PIL import Image, ImageDraw, ImageFont
+
+from foam.files import temp_path_beside
 
 __all__ = ["VideoWriter", "compose_rollout_frame"]
 
@@ -215,10 +216,7 @@ class VideoWriter:
     def _start(self, shape: tuple[int, ...]) -> None:
         height, width = shape[:2]
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp_name = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.stem}.",
-                                        suffix=".tmp.mp4")
-        os.close(fd)
-        self._tmp = Path(tmp_name)
+        self._tmp = temp_path_beside(self.path, suffix=".tmp.mp4")
         self._frame_shape = shape
         self._encoder = imageio_ffmpeg.write_frames(
             str(self._tmp),
