@@ -102,15 +102,18 @@ def test_record_option_reaches_the_scene_and_the_metadata(tmp_path):
     import foam
 
     env = foam.make(TASK, image_size=(24, 32))
+
+    def colours_on_the_high_side():
+        y = {c: env.unwrapped.sim.body_pos(block_name("left", c))[1] for c in ("red", "yellow", "blue", "green")}
+        return frozenset(sorted(y, key=y.get)[2:])
+
     pairs = []
     for episode in episodes:
         env.reset(options={"initial_state": episode.initial_state})
-        y = {c: env.unwrapped.sim.body_pos(block_name("left", c))[1] for c in ("red", "yellow", "blue", "green")}
-        pairs.append(frozenset(sorted(y, key=y.get)[2:]))
+        pairs.append(colours_on_the_high_side())
     assert len(set(pairs)) > 1, pairs
     env.reset(seed=0)
-    y = {c: env.unwrapped.sim.body_pos(block_name("left", c))[1] for c in ("red", "yellow", "blue", "green")}
-    assert frozenset(sorted(y, key=y.get)[2:]) == {"red", "blue"}  # default layout, for contrast
+    assert colours_on_the_high_side() == {"red", "blue"}  # default layout, for contrast
 
 
 def test_record_refuses_an_unknown_option_before_writing(tmp_path, capsys):

@@ -7,8 +7,8 @@ import json
 import os
 import sys
 import time
-from typing import Any
 from pathlib import Path
+from typing import Any
 
 
 class UsageError(Exception):

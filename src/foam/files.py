@@ -2,17 +2,18 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
+import secrets
 from pathlib import Path
 
 
 def temp_path_beside(path: Path, suffix: str = ".tmp") -> Path:
-    """An empty, hidden temporary file in ``path``'s folder, with the permissions a plain
-    ``open(path, "w")`` would give (mkstemp's are 0600, which a rename would carry over)."""
-    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=suffix)
-    os.close(fd)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(name, 0o666 & ~umask)
-    return Path(name)
+    """A new, empty, hidden file in ``path``'s folder. It is created like a plain
+    ``open(path, "w")``, so it gets the umask's permissions (mkstemp's 0600 would survive the
+    rename)."""
+    while True:
+        temp = path.parent / f".{path.stem}.{secrets.token_hex(6)}{suffix}"
+        try:
+            with open(temp, "x"):
+                return temp
+        except FileExistsError:
+            continue

@@ -13,12 +13,11 @@ import numpy as np
 from foam.sim.handles import Sim
 from foam.sim.registry import get_scenario, get_task
 from foam.sim.render import CameraRenderer
-from foam.sim.scenario import Scenario
 from foam.sim.robot import ACTION_DIM, ARM_DOF, ARMS, PER_ARM
+from foam.sim.scenario import Scenario
 from foam.sim.scene import CONTROL_HZ, SUBSTEPS, WRIST_CAMERAS, SceneConfig, compiled_model
 
 STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
-
 
 
 def scenario_options(scenario: Scenario, overrides: dict[str, Any] | None) -> Any:
