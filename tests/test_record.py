@@ -126,3 +126,50 @@ def test_record_refuses_an_unknown_option_before_writing(tmp_path, capsys):
     assert not (tmp_path / "x").exists()
     assert main(["record", TASK, "--episodes", "1", "--out", str(tmp_path / "x"), "--option", "shuffle"]) == 2
     assert "--option 'shuffle' is not KEY=VALUE" in capsys.readouterr().err
+
+
+def test_execution_noise_is_smooth_seeded_and_leaves_grippers_alone():
+    from foam.data.record import ExecutionNoise
+    from foam.sim.rollout import ARM_JOINTS
+
+    assert ExecutionNoise().perturber(0) is None
+    noise = ExecutionNoise(std=0.02, steps=10)
+    perturb, again = noise.perturber(5), noise.perturber(5)
+    action = np.linspace(-1, 1, 14).astype(np.float32)
+    offsets = np.stack([perturb(action) - action for _ in range(20000)])
+    np.testing.assert_array_equal(offsets[:50], np.stack([again(action) - action for _ in range(50)]))
+    grippers = np.setdiff1d(np.arange(14), ARM_JOINTS)
+    assert np.all(offsets[:, grippers] == 0)
+    arm = offsets[:, ARM_JOINTS]
+    assert np.allclose(arm.std(axis=0), 0.02, rtol=0.15)
+    lag1 = np.mean([np.corrcoef(arm[:-1, j], arm[1:, j])[0, 1] for j in range(arm.shape[1])])
+    assert abs(lag1 - np.exp(-1 / 10)) < 0.02
+    assert not np.allclose(offsets[:50], np.stack([noise.perturber(6)(action) - action for _ in range(50)]))
+    with pytest.raises(ValueError, match="std >= 0"):
+        ExecutionNoise(std=-0.1)
+
+
+def test_execution_noise_moves_the_robot_but_keeps_the_experts_labels(tmp_path):
+    from foam.data.record import ExecutionNoise
+    from foam.sim.rollout import ARM_JOINTS
+
+    record([TASK], 1, tmp_path / "clean", **FAST)
+    record([TASK], 1, tmp_path / "noisy", execution_noise=ExecutionNoise(0.02, 10), **FAST)
+    clean, noisy = (read_episode(tmp_path / name / f"{TASK}_ep00000.hdf5") for name in ("clean", "noisy"))
+    assert clean.seed == noisy.seed  # the same initial state, so the same plan
+    # The expert follows its plan from the initial state: its labels do not depend on where the
+    # noise pushed the arm, and lead back to the plan from there.
+    np.testing.assert_array_equal(clean.action, noisy.action)
+    drift = np.abs(noisy.qpos[:, ARM_JOINTS] - clean.qpos[:, ARM_JOINTS]).max()
+    assert 0.01 < drift < 0.2, drift
+    assert noisy.extras["execution_noise_std"] == 0.02 and noisy.extras["execution_noise_steps"] == 10
+    assert "execution_noise_std" not in clean.extras
+
+
+def test_record_refuses_negative_execution_noise(tmp_path, capsys):
+    from foam.cli import main
+
+    assert main(["record", TASK, "--episodes", "1", "--out", str(tmp_path / "x"), "--execution-noise", "-0.1"]) == 2
+    error = capsys.readouterr().err
+    assert "execution noise needs std >= 0" in error and error.count("\n") == 1
+    assert not (tmp_path / "x").exists()

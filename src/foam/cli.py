@@ -91,14 +91,15 @@ def cmd_expert(args: argparse.Namespace) -> None:
 
 
 def cmd_record(args: argparse.Namespace) -> None:
-    from foam.data.record import record
+    from foam.data.record import ExecutionNoise, record
     from foam.sim.registry import select_tasks
 
     tasks = [t.name for t in select_tasks(args.task)]
     options = dict(_key_value(item, "--option", "shuffle_colours=true") for item in args.option)
     summary = record(tasks, args.episodes, args.out, seed=args.seed, image_size=args.size,
                      cameras=tuple(args.cameras.split(",")), workers=args.workers, max_attempts=args.max_attempts,
-                     options=options, codec=args.codec)
+                     options=options, codec=args.codec,
+                     execution_noise=ExecutionNoise(args.execution_noise, args.noise_steps))
     if args.json:
         print(json.dumps(summary.to_dict()))
         return
@@ -301,6 +302,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "--option shuffle_colours=true; kept in each episode's metadata")
     p.add_argument("--codec", default="zstd", choices=["zstd", "gzip"],
                    help="image compression: zstd (fast; plain h5py needs `import hdf5plugin`) or gzip (portable)")
+    p.add_argument("--execution-noise", type=float, default=0.0, metavar="RAD",
+                   help="recovery data: execute the expert's arm targets plus smooth noise of this std and "
+                        "record its clean targets as the labels (default 0: off)")
+    p.add_argument("--noise-steps", type=float, default=10.0, metavar="N",
+                   help="correlation time of --execution-noise in control steps (default 10)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_record)
 

@@ -27,6 +27,50 @@ class RecordError(RuntimeError):
 
 
 @dataclass(frozen=True)
+class ExecutionNoise:
+    """Recovery (DART-style) data: the env executes the expert's arm targets plus smooth noise,
+    and the episode records the expert's own targets as the labels.
+
+    The expert follows its plan from the initial state, so from a state the noise pushed the
+    arm into, its next target leads back to the plan: the demonstrations then show
+    corrections that a policy needs once its own errors take it off the demonstrated states.
+    The noise is an AR(1) process per arm joint with stationary std ``std`` (rad) and
+    correlation time ``steps``, drawn from the episode's seed, so a recording is reproducible.
+    Grippers are never perturbed.
+    """
+
+    std: float = 0.0
+    steps: float = 10.0
+
+    def __post_init__(self):
+        if self.std < 0 or self.steps < 1:
+            raise ValueError(f"execution noise needs std >= 0 and steps >= 1, got {self.std} and {self.steps}")
+
+    def perturber(self, seed: int):
+        """``action -> executed action`` for one episode, or None when the noise is off."""
+        if self.std == 0:
+            return None
+        from foam.sim.rollout import ARM_JOINTS
+
+        rng = np.random.default_rng([seed, 0xDA27])
+        keep = float(np.exp(-1.0 / self.steps))
+        fresh = self.std * float(np.sqrt(1.0 - keep**2))
+        state = rng.normal(0.0, self.std, len(ARM_JOINTS))
+
+        def perturb(action: np.ndarray) -> np.ndarray:
+            nonlocal state
+            executed = action.copy()
+            executed[ARM_JOINTS] += state.astype(action.dtype)
+            state = keep * state + fresh * rng.normal(0.0, 1.0, len(ARM_JOINTS))
+            return executed
+
+        return perturb
+
+    def extras(self) -> dict:
+        return {"execution_noise_std": self.std, "execution_noise_steps": self.steps} if self.std else {}
+
+
+@dataclass(frozen=True)
 class RecordJob:
     task: str
     index: int
@@ -38,6 +82,7 @@ class RecordJob:
     max_steps: int
     options: tuple = ()
     codec: str = "zstd"
+    execution_noise: ExecutionNoise = ExecutionNoise()
 
 
 @dataclass
@@ -87,7 +132,7 @@ def _env_for(job: RecordJob):
     return _ENVS[key]
 
 
-def _rollout(env, seed: int):
+def _rollout(env, seed: int, execution_noise: ExecutionNoise = ExecutionNoise()):
     """One expert episode with observations paired with the actions taken from them (ACT's
     convention); the goal image is the last recorded head frame."""
     from foam.sim.rollout import run_expert_episode
@@ -101,7 +146,7 @@ def _rollout(env, seed: int):
         for camera, image in observation.get("images", {}).items():
             frames[camera].append(image)
 
-    result = run_expert_episode(env, seed, on_step=keep)
+    result = run_expert_episode(env, seed, on_step=keep, perturb=execution_noise.perturber(seed))
     return result, env.unwrapped.initial_state, qpos, qvel, actions, frames
 
 
@@ -113,7 +158,7 @@ def record_one(job: RecordJob) -> RecordOutcome:
     failed = []
     for attempt in range(job.max_attempts):
         seed = record_seed(job.seed, job.index, attempt)
-        result, initial_state, qpos, qvel, actions, frames = _rollout(env, seed)
+        result, initial_state, qpos, qvel, actions, frames = _rollout(env, seed, job.execution_noise)
         if not result.success:
             failed.append(seed)
             continue
@@ -122,6 +167,7 @@ def record_one(job: RecordJob) -> RecordOutcome:
                           category=task.category, seed=seed, fps=50, qpos=np.stack(qpos), qvel=np.stack(qvel),
                           action=np.stack(actions), initial_state=initial_state, images=images,
                           extras={"attempt": attempt, "steps_to_success": int(result.steps_to_success),
+                                  **job.execution_noise.extras(),
                                   **({"scenario_options": json.dumps(dict(job.options))} if job.options else {})})
         job.path.parent.mkdir(parents=True, exist_ok=True)
         write_episode(job.path, episode, codec=job.codec, overwrite=True)
@@ -142,12 +188,15 @@ def _is_complete(path: Path) -> bool:
 
 def record(tasks: list[str], episodes: int, out: str | Path, seed: int = 0, image_size: tuple[int, int] = (480, 640),
            cameras: tuple[str, ...] = ("head",), workers: int = 1, max_attempts: int = 10, max_steps: int = 450,
-           options: dict | None = None, codec: str = "zstd", progress: bool = True) -> RecordSummary:
+           options: dict | None = None, codec: str = "zstd", progress: bool = True,
+           execution_noise: ExecutionNoise = ExecutionNoise()) -> RecordSummary:
     """Record ``episodes`` successful expert episodes of each task into ``out/`` (one file each).
 
     ``options`` are scenario option overrides applied to every task (see ``foam.make``).
     ``codec`` "zstd" (default: fast, needs ``import hdf5plugin`` to read with plain h5py) or
     "gzip" (readable by any HDF5 build, ~3x slower to write).
+    ``execution_noise`` makes recovery data (see ``ExecutionNoise``); episodes that fail under
+    it are retried on the next seed like any other failure.
 
     Raises RecordError naming the task and the expert's success rate when an episode needs
     more than ``max_attempts`` tries.
@@ -178,7 +227,7 @@ def record(tasks: list[str], episodes: int, out: str | Path, seed: int = 0, imag
             for stale in path.parent.glob(f".{path.name}.*.tmp"):
                 stale.unlink()  # left by a recorder that was killed mid-write
             jobs.append(RecordJob(task, index, seed, path, tuple(image_size), tuple(cameras), max_attempts, max_steps,
-                                  tuple(sorted(options.items())), codec))
+                                  tuple(sorted(options.items())), codec, execution_noise))
     attempts = {task: 0 for task in tasks}
     successes = {task: 0 for task in tasks}
     written = 0

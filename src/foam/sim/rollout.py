@@ -30,14 +30,16 @@ class ExpertEpisode:
 
 
 def run_expert_episode(env, seed: int, steps: int | None = None, on_step: Callable | None = None,
-                       stop_at_success: bool = False) -> ExpertEpisode:
+                       stop_at_success: bool = False,
+                       perturb: Callable[[np.ndarray], np.ndarray] | None = None) -> ExpertEpisode:
     """Roll the expert out for the env's full episode (``max_steps``), like the recorder does.
 
     ``stop_at_success`` ends the rollout once success has held (success and steps to success
     are the same; tracking errors then cover only the steps run): for fast reliability sweeps.
 
     ``on_step(observation, action, next_observation, info)`` sees every step (the recorder
-    hooks in here).
+    hooks in here); ``action`` there is the expert's, also when ``perturb(action)`` is what the
+    env executes (recovery data: the expert's label from a state it was pushed into).
     Success means the predicate held for the hold time at some step.
     """
     from foam import expert
@@ -50,7 +52,7 @@ def run_expert_episode(env, seed: int, steps: int | None = None, on_step: Callab
     reason = ""
     for step in range(steps):
         action = policy.act(observation)
-        next_observation, _, _, _, info = env.step(action)
+        next_observation, _, _, _, info = env.step(action if perturb is None else perturb(action))
         if on_step is not None:
             on_step(observation, action, next_observation, info)
         observation = next_observation
