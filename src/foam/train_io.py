@@ -24,7 +24,7 @@ from safetensors.torch import load_file, save_file
 from foam.errors import RESUME_FIX, InputFileError, reading
 
 if TYPE_CHECKING:
-    from foam.train import TrainConfig
+    from foam.train_config import TrainConfig
 
 TRAIN_LOG = "train_log.jsonl"
 TENSORBOARD_DIR = "tb"
