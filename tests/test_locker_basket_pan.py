@@ -9,7 +9,7 @@ import pytest
 import foam
 from foam.sim.props import yaw_quat
 from foam.sim.registry import get_task, select_tasks
-from foam.sim.scenarios.containers import container_frame, touched_by_gripper
+from foam.sim.scenarios.containers import container_frame, in_container, mid_range, move_is_clear, solve_posture, touched_by_gripper
 
 
 def _env(task, seed=3):
@@ -155,3 +155,51 @@ def test_options_find_their_items_by_name_and_name_the_ones_there_are():
         assert [options.item(name).name for name in names] == names
         with pytest.raises(ValueError, match=f"no object 'anvil'.*{names[0]}"):
             options.item("anvil")
+
+
+def _run_until(env, policy, label, side="left"):
+    """Step the expert to the end of its waypoint ``label``; that waypoint."""
+    waypoints = policy.plan.arms[side]
+    index = next(i for i, w in enumerate(waypoints) if w.label == label)
+    for _ in range(sum(w.steps for w in waypoints[:index + 1])):
+        env.step(policy.act())
+    return waypoints[index]
+
+
+def test_front_grasp_first_posture_is_reached_clear_of_the_objects():
+    """Seed 1005: the first posture the solve found from home swept a finger through the camera
+    on the way there. The one chosen now moves clear (``move_is_clear``, which does flag a move
+    through the camera), and the camera is where it lay when the fingers close on it."""
+    env = foam.make("put_camera_into_basket", cameras=())
+    env.reset(seed=1005)
+    sim = env.unwrapped.sim
+    arm = sim.arms["left"]
+    policy = foam.expert(env)
+    over = policy.plan.arms["left"][0]
+    assert over.label == "over" and move_is_clear(sim, "left", arm.home, over.joints)
+    through = solve_posture(sim, "left", sim.body_pos("camera"), sim.tcp_pose("left")[1])
+    assert not move_is_clear(sim, "left", arm.home, through)
+    start = sim.body_pos("camera").copy()
+    _run_until(env, policy, "move in")
+    assert np.linalg.norm(sim.body_pos("camera") - start) < 0.005
+
+
+def test_solved_postures_keep_full_turn_joints_mid_range():
+    env = _env("put_hammer_on_locker_top_layer")
+    q = np.array([7.0, -4.0, 2.5, 6.2, -6.0, 3.5])
+    wrapped = mid_range(env.sim, q)
+    assert np.all(np.abs(wrapped[[0, 1, 3, 4, 5]]) <= np.pi) and wrapped[2] == 2.5
+    np.testing.assert_allclose(np.cos(wrapped), np.cos(q), atol=1e-12)
+
+
+def test_camera_goes_all_the_way_into_the_top_layer():
+    """Seed 1001: pointing straight along the locker's depth, the arm met a wrist singularity on
+    the straight move in and stopped 13 cm short, the camera in front of the locker; turned
+    ``carry_yaw`` it gets there (to within the servos' lag) with the camera inside the layer."""
+    env = foam.make("put_camera_on_locker_top_layer", cameras=())
+    env.reset(seed=1001)
+    policy = foam.expert(env)
+    set_down = _run_until(env, policy, "set down")
+    sim, locker = env.unwrapped.sim, env.unwrapped.options.locker
+    assert np.linalg.norm(sim.tcp_pose("left")[0] - set_down.pos) < 0.05
+    assert locker.layer_volume("top").contains(in_container(sim, "camera", "locker"))

@@ -25,6 +25,7 @@ from foam.sim.expert import Plan, Waypoint
 from foam.sim.handles import Sim
 from foam.sim.ik import ArmIK, IKConfig, forward_tcp
 from foam.sim.props import Item, find_item, yaw_quat
+from foam.sim.robot import mount_pos
 from foam.sim.sampling import PoseRange, Range, uniform
 from foam.sim.scenario import TaskSpec
 from foam.sim.scene import SceneConfig, TableConfig
@@ -80,6 +81,10 @@ class ContainerOptions:
             off the table.
         carry_pitch: downward tilt of the tool (rad) while it sets a front-grasped object down
             (a high layer near the torso is reached with the tool horizontal).
+        carry_yaw: how far the tool turns (rad) from the approach towards the other arm's side
+            while it carries a front-grasped object in: pointing straight along the approach
+            with the wrist near the torso, the arm passes a wrist singularity (joint 5 near 0)
+            on the straight move in, where the differential IK stalls.
         over: where a front grasp's first pose is, from its line-up (m along the object,
             m up), and ``over_pitch`` the tool's tilt there: that pose is solved in one jump
             (``solve_posture``), and this one is the one reached most reliably from home
@@ -111,6 +116,7 @@ class ContainerOptions:
     near: float = 0.05
     front_pitch: float = 0.15
     carry_pitch: float = 0.15
+    carry_yaw: float = 0.0
     over_pitch: float = 0.15
     over: tuple[float, float] = (0.0, 0.15)
     top_pitch: float = 0.7
@@ -243,18 +249,41 @@ def _opening_command(sim: Sim, opening: float) -> float:
     return float(np.clip(1.0 - opening / sim.robot.arm.stroke, 0.0, 1.0))
 
 
-# Postures the frontal-pose solve may start from besides home (offsets of the six joints,
-# rad): from home alone it lands on a wrong branch in about one scene in eight.
+# Postures the frontal-pose solve starts from (offsets from home of the six joints, rad):
+# from home alone it lands on a wrong branch in about one scene in eight.
 _STARTS = tuple(np.array(offset) for offset in ((0, 0, 0, 0, 0, 0), (0, 0, 0, 0, 0.8, 0), (0, 0, 0, 0, -0.8, 0),
                                                 (0, 0.4, -0.6, 0, 0, 0), (0.5, 0, 0, 0, 0, 0), (0, 0, 0, 1.0, 0, 0)))
 
 
-def solve_posture(sim: Sim, side: str, pos: np.ndarray, rot: np.ndarray, tolerance: float = 0.003) -> np.ndarray:
-    """Arm joints putting the tcp at ``pos``/``rot``: differential IK from home, and from the
-    other ``_STARTS`` while it misses by more than ``tolerance`` (m); the closest one found.
-    Deterministic, so the expert stays a function of the state."""
+def move_is_clear(sim: Sim, side: str, start: np.ndarray, end: np.ndarray, samples: int = 24) -> bool:
+    """No part of the arm from its forearm on (wrist, gripper, fingers) penetrates anything
+    along the joint-space line from ``start`` to ``end`` (a kinematic check on a copy of the
+    state: the objects and containers stay where they are now)."""
+    model, arm = sim.model, sim.arms[side]
+    data = mujoco.MjData(model)
+    data.qpos[:] = sim.data.qpos
+    fixed = {model.body(f"{side}/{name}").id for name in ("base", "link1", "link2")}
+    own = {body for body in range(model.nbody) if model.body(body).name.startswith(f"{side}/")}
+    for s in np.linspace(0.0, 1.0, samples):
+        data.qpos[arm.qpos] = start + s * (end - start)
+        mujoco.mj_fwdPosition(model, data)
+        for contact in data.contact[:data.ncon]:
+            bodies = {int(model.geom_bodyid[contact.geom1]), int(model.geom_bodyid[contact.geom2])}
+            if len(bodies & own) == 1 and not bodies & fixed and contact.dist < 0:
+                return False
+    return True
+
+
+def solve_posture(sim: Sim, side: str, pos: np.ndarray, rot: np.ndarray, tolerance: float = 0.003,
+                  clear: bool = False) -> np.ndarray:
+    """Arm joints putting the tcp at ``pos``/``rot``: differential IK from home and the other
+    ``_STARTS``; of the postures within ``tolerance`` (m) (``mid_range``), the one nearest
+    home in joint space (the least sweeping move from there), with
+    ``clear`` the nearest whose joint-space move from home touches nothing
+    (``move_is_clear``); the closest miss if none is within. Deterministic, so the expert
+    stays a function of the state."""
     arm = sim.arms[side]
-    best, best_error = arm.home, np.inf
+    found = []
     for offset in _STARTS:
         solver = ArmIK(sim, (side,), IKConfig(iterations=1, max_joint_speed=20.0))
         q = sim.data.qpos.copy()
@@ -263,12 +292,22 @@ def solve_posture(sim: Sim, side: str, pos: np.ndarray, rot: np.ndarray, toleran
         for _ in range(150):
             joints = solver.solve({side: (pos, rot)}, 0.05)[side]
         q[arm.qpos] = joints
-        error = float(np.linalg.norm(forward_tcp(sim.model, q, arm.tcp_site)[0] - pos))
-        if error < best_error:
-            best, best_error = joints, error
-        if best_error <= tolerance:
-            break
-    return best
+        found.append((float(np.linalg.norm(forward_tcp(sim.model, q, arm.tcp_site)[0] - pos)),
+                      mid_range(sim, joints)))
+    within = sorted((item for item in found if item[0] <= tolerance),
+                    key=lambda item: float(np.linalg.norm(item[1] - arm.home)))
+    for _, joints in within:
+        if not clear or move_is_clear(sim, side, arm.home, joints):
+            return joints
+    return within[0][1] if within else min(found, key=lambda item: item[0])[1]
+
+
+def mid_range(sim: Sim, joints: np.ndarray) -> np.ndarray:
+    """``joints`` with each joint that turns a full turn either way brought into [-pi, pi]
+    (the same posture): a joint left near its limit cannot turn on that way while the
+    differential IK tracks the next segments (a wrist at 2 pi stalled a straight move)."""
+    wrapped = np.mod(joints + np.pi, 2 * np.pi) - np.pi
+    return np.where(np.array(sim.robot.arm.joint_range) >= 2 * np.pi, wrapped, joints)
 
 
 def grasp_waypoints(sim: Sim, side: str, item: Item, carry_yaw: float, options: ContainerOptions) -> list[Waypoint]:
@@ -295,7 +334,7 @@ def grasp_waypoints(sim: Sim, side: str, item: Item, carry_yaw: float, options: 
         # from home, the differential IK falls into a wrong posture.
         over = line_up + options.over[0] * np.array([*along, 0.0]) + np.array([0.0, 0.0, options.over[1]])
         over_rot = side_rotation(along, np.array([-along[1], along[0]]), options.over_pitch)
-        start = [Waypoint(None, None, ready, timing.reach, "over", joints=solve_posture(sim, side, over, over_rot)),
+        start = [Waypoint(None, None, ready, timing.reach, "over", joints=solve_posture(sim, side, over, over_rot, clear=True)),
                  Waypoint(line_up, rot, ready, timing.descend, "line up")]
     else:
         raise ValueError(f"{item.name}: grasp approach {item.grasp.approach!r} is not 'top' or 'front'")
@@ -325,7 +364,11 @@ def put_plan(sim: Sim, task: TaskSpec, item_name: str, target: np.ndarray, appro
     held = (_bounding_points(sim, item_name) - grasp_pos) @ grasp_rot
 
     if item.grasp.approach == "front":
-        rot = side_rotation(along[:2], np.array([-along[1], along[0]]), options.carry_pitch)
+        # Turned ``carry_yaw`` away from the arm's own side (see ContainerOptions).
+        turn = -np.sign(mount_pos(sim.robot, side)[1]) * options.carry_yaw
+        tool = np.array([np.cos(turn) * along[0] - np.sin(turn) * along[1],
+                         np.sin(turn) * along[0] + np.cos(turn) * along[1]])
+        rot = side_rotation(tool, np.array([-tool[1], tool[0]]), options.carry_pitch)
     else:
         rot = approach_rotation(along[:2], options.top_pitch)
     stroke = sim.robot.arm.stroke

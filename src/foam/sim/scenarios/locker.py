@@ -48,7 +48,8 @@ class LockerOptions(ContainerOptions):
     placement: PoseRange = field(default_factory=lambda: PoseRange(x=(0.58, 0.62), y=(-0.03, 0.01),
                                                                     yaw=(-0.05, 0.05)))
     set_offset: tuple[float, float] = (0.10, 0.03)
-    carry_pitch: float = 0.0
+    carry_pitch: float = -0.15
+    carry_yaw: float = 0.4
     clear_ahead: bool = True
     drop_gap: float = 0.006
     release_margin: float | None = 0.04
