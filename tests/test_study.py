@@ -341,6 +341,13 @@ def test_committed_studies_load_with_the_documented_scale():
     paper = load_study(REPO / "studies" / "paper.toml")
     assert paper.data.size == (480, 640) and paper.data.episodes == 50 and paper.eval.trials == 50
     assert paper.train.preset == "paper" and all(p.preset == "paper" for p in paper.policies)
+    # The budget check is cpu.toml with twice the steps: same data, recipe and evaluation.
+    budget = load_study(REPO / "studies" / "cpu_budget.toml")
+    assert budget.names == ["foam"] and budget.train.steps == 2 * cpu.train.steps
+    assert budget.data == cpu.data and budget.eval == cpu.eval and budget.policy("foam") == cpu.policy("foam")
+    same = {"steps", "save_every", "keep_last"}
+    assert {k: v for k, v in vars(budget.train).items() if k not in same} == \
+        {k: v for k, v in vars(cpu.train).items() if k not in same}
 
 
 # --- foam train --keep-last ---------------------------------------------------------------------
