@@ -193,6 +193,25 @@ def test_success_needs_the_hold_time():
     assert terminated
 
 
+def test_opener_goes_home_without_pushing_the_drawer_back():
+    """Seed 1004: going home along a straight tcp path, the opening arm lagged, dipped and swept
+    its gripper into the drawer front (pushed back to 0.11 m, the bottle on the floor). Home in
+    joint space, the drawer stays as pulled and the bottle goes in."""
+    env = foam.make("open_drawer_put_blue_bottle_in", cameras=())
+    episode = run_expert_episode(env, 1004)
+    opening = env.unwrapped.sim.joint_value(env.unwrapped.options.cabinet.drawer_joint(DRAWER))
+    assert opening > 0.18 and episode.success, (opening, episode.reason)
+
+
+def test_right_arm_lowers_a_bottle_without_pressing_on_the_cabinet():
+    """Seed 8: letting the bottle go in the middle of the exposed drawer, leaning 8 rad/m, the
+    right arm's wrist pressed on the carcass and a finger on the middle drawer's handle while it
+    lowered (servo rms 0.052 rad over the episode); nearer the robot and leaning less, it does not."""
+    env = foam.make("put_blue_bottle_in_bottom_drawer_right", cameras=())
+    episode = run_expert_episode(env, 8)
+    assert episode.success and episode.rms_tracking_error < 0.025, episode
+
+
 # --- designed ambiguity ----------------------------------------------------------------------
 
 def _goal_image(task, seed):

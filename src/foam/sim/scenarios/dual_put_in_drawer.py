@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from foam.sim.expert import Plan
+from foam.sim.expert import Plan, Waypoint
 from foam.sim.handles import Sim
 from foam.sim.sampling import Range
 from foam.sim.scenario import Scenario, TaskSpec
@@ -74,7 +74,10 @@ def _plan(sim: Sim, task: TaskSpec, options: DualPutInDrawerOptions, scene: Scen
     placer, opener = task["arm"], task["opener"]
     homes = {side: sim.tcp_pose(side) for side in (placer, opener)}
     opener_plan = pull_open(sim, options, DRAWER, options.pull, options.handle_grasp)
-    opener_plan += go_home(*homes[opener], sim.arms[opener].home, OPEN, options.timing.home)
+    # Home in joint space: on the straight tcp path home from its turned, tilted grasp the
+    # opener's IK lags and dips, and the settle then swept its gripper into the drawer front
+    # (pushed back to 0.10 m on 2 of 40 seeds).
+    opener_plan.append(Waypoint(None, None, OPEN, options.timing.home, "home", joints=sim.arms[opener].home))
     item = options.item(task["object"])
     placer_plan = place_in_drawer(sim, placer, item, options, options.pull)
     placer_plan += go_home(*homes[placer], sim.arms[placer].home, OPEN, options.timing.home)

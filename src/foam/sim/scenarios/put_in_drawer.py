@@ -49,13 +49,15 @@ class PutInDrawerOptions(CabinetOptions):
         grip_fraction: a gripper with the object between its fingers holds it once its jaws
             have closed this fraction of the way to the object's grasp width.
         drop_depth: how far behind the drawer front's inner face the object's centre is let go,
-            as a fraction of the opening (0.5: the middle of the exposed part).
+            as a fraction of the opening (0.5: the middle of the exposed part). Nearer the
+            robot than the middle: farther in, the placing arm's wrist meets the cabinet's
+            front (link 5 on the carcass, a finger on the middle drawer's handle) as it lowers.
         drop_gap: height of the object's lowest point above the drawer floor when let go (m).
         carry_margin: how far the carried object's bottom clears the drawer front (m).
         lean_gain, max_lean: the placing tcp leans from vertical towards the far side by
             ``lean_gain`` rad per metre that the drop point lies across the arm's shoulder
             towards the other arm (at most ``max_lean``): a sideways-mounted arm reaches across
-            the midline that way.
+            the midline that way; leaning more puts the wrist out against the cabinet's front.
     """
 
     items: tuple[Item, ...] = (APPLE, BANANA, BLUE_BOTTLE, GREEN_BOTTLE)
@@ -68,10 +70,10 @@ class PutInDrawerOptions(CabinetOptions):
     park_spacing: float = 0.3
     rest_speed: float = 0.05
     grip_fraction: float = 0.5
-    drop_depth: float = 0.5
+    drop_depth: float = 0.35
     drop_gap: float = 0.02
     carry_margin: float = 0.03
-    lean_gain: float = 8.0
+    lean_gain: float = 5.0
     max_lean: float = 0.8
     timing: Timing = field(default_factory=lambda: Timing(reach=70, descend=35, grip=20, lift=50, transport=70,
                                                           retreat=30, home=70))
