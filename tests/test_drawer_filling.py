@@ -195,8 +195,8 @@ def test_success_needs_the_hold_time():
 
 def test_opener_goes_home_without_pushing_the_drawer_back():
     """Seed 1004: going home along a straight tcp path, the opening arm lagged, dipped and swept
-    its gripper into the drawer front (pushed back to 0.11 m, the bottle on the floor). Home in
-    joint space, the drawer stays as pulled and the bottle goes in."""
+    its gripper into the drawer front (pushed back to 0.11 m, the bottle on the floor). Backing
+    off as it pulled, then home in joint space, the drawer stays as pulled and the bottle goes in."""
     env = foam.make("open_drawer_put_blue_bottle_in", cameras=())
     episode = run_expert_episode(env, 1004)
     opening = env.unwrapped.sim.joint_value(env.unwrapped.options.cabinet.drawer_joint(DRAWER))

@@ -74,10 +74,13 @@ def _plan(sim: Sim, task: TaskSpec, options: DualPutInDrawerOptions, scene: Scen
     placer, opener = task["arm"], task["opener"]
     homes = {side: sim.tcp_pose(side) for side in (placer, opener)}
     opener_plan = pull_open(sim, options, DRAWER, options.pull, options.handle_grasp)
-    # Home in joint space: on the straight tcp path home from its turned, tilted grasp the
-    # opener's IK lags and dips, and the settle then swept its gripper into the drawer front
-    # (pushed back to 0.10 m on 2 of 40 seeds).
-    opener_plan.append(Waypoint(None, None, OPEN, options.timing.home, "home", joints=sim.arms[opener].home))
+    # Back over its home position still turned and tilted as it pulled (a straight tcp path it
+    # tracks), then home in joint space. The straight tcp path to the home pose, turning the
+    # tool, lags and dips, and a joint-space move from over the drawer sweeps the fingers
+    # down: either swept the gripper into the drawer front (pushed back to 0.10 m).
+    risen = opener_plan[-1]
+    opener_plan += [Waypoint(homes[opener][0], risen.rot, OPEN, options.timing.home // 2, "withdraw"),
+                    Waypoint(None, None, OPEN, options.timing.home, "home", joints=sim.arms[opener].home)]
     item = options.item(task["object"])
     placer_plan = place_in_drawer(sim, placer, item, options, options.pull)
     placer_plan += go_home(*homes[placer], sim.arms[placer].home, OPEN, options.timing.home)
