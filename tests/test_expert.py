@@ -24,20 +24,11 @@ def _sampled_tasks() -> list[str]:
     return out
 
 
-# Experts below the bar, measured and described in docs/benchmark.md; kept in the run (not
-# strict) so a fix shows as XPASS. Tracking: the wrist presses on the cabinet while lowering a
-# long object (rms 0.051-0.053 rad against the 0.05 bound, the episodes succeed). Sweep: the
-# joint-space move to the front grasp's first posture sweeps a finger through the objects.
-_TRACKING = "tracking error over the bound: the wrist presses on the cabinet (docs/benchmark.md)"
-_SWEEP = "fails on some seeds: the move to the front grasp sweeps a finger through the objects"
-KNOWN_DEFECTS = {
-    **{f"put_{o}_in_bottom_drawer_right": _TRACKING for o in ("banana", "blue_bottle", "green_bottle")},
-    **{f"open_drawer_put_{o}_in": _TRACKING for o in ("banana", "blue_bottle", "green_bottle")},
-    "put_camera_on_locker_top_layer": _SWEEP,
-    "put_camera_on_locker_middle_layer": _SWEEP,
-    "put_camera_into_basket": _SWEEP,
-    "put_hammer_into_basket": _SWEEP,
-}
+# Experts below the bar, measured and described in docs/benchmark.md, by task name: kept in
+# the run (not strict) so a fix shows as XPASS. None at present: the drawer-filling experts'
+# wrists pressing on the cabinet and the container experts' front-grasp sweep and top-layer
+# stall were fixed (docs/benchmark.md, issue 11).
+KNOWN_DEFECTS: dict[str, str] = {}
 
 
 def _cases() -> list:
