@@ -276,10 +276,10 @@ def move_is_clear(sim: Sim, side: str, start: np.ndarray, end: np.ndarray, sampl
 
 def solve_posture(sim: Sim, side: str, pos: np.ndarray, rot: np.ndarray, tolerance: float = 0.003,
                   clear: bool = False) -> np.ndarray:
-    """Arm joints putting the tcp at ``pos``/``rot``: differential IK from home and the other
-    ``_STARTS``; of the postures within ``tolerance`` (m) (``mid_range``), the one nearest
-    home in joint space (the least sweeping move from there), with
-    ``clear`` the nearest whose joint-space move from home touches nothing
+    """Arm joints putting the tcp at ``pos``/``rot``, for a joint-space move from home:
+    differential IK from home and the other ``_STARTS``; of the postures found within
+    ``tolerance`` (m), brought ``mid_range``, the one nearest home in joint space (the least
+    sweeping move), with ``clear`` the nearest whose move from home touches nothing
     (``move_is_clear``); the closest miss if none is within. Deterministic, so the expert
     stays a function of the state."""
     arm = sim.arms[side]
