@@ -204,9 +204,9 @@ def test_opener_goes_home_without_pushing_the_drawer_back():
 
 
 def test_right_arm_lowers_a_bottle_without_pressing_on_the_cabinet():
-    """Seed 8: letting the bottle go in the middle of the exposed drawer, leaning 8 rad/m, the
-    right arm's wrist pressed on the carcass and a finger on the middle drawer's handle while it
-    lowered (servo rms 0.052 rad over the episode); nearer the robot and leaning less, it does not."""
+    """Seed 8: letting the bottle go in the middle of the exposed drawer, the right arm's wrist
+    pressed on the carcass and a finger on the middle drawer's handle while it lowered (servo
+    rms 0.052 rad over the episode); a quarter of the way in from the front, it does not."""
     env = foam.make("put_blue_bottle_in_bottom_drawer_right", cameras=())
     episode = run_expert_episode(env, 8)
     assert episode.success and episode.rms_tracking_error < 0.025, episode
@@ -231,10 +231,10 @@ def test_left_right_and_dual_goal_images_look_alike():
     120×160, all from one seed (the scenarios' samplers draw the same cabinet and object pose).
 
     The left-arm and right-arm goals for the apple differ by less than a third of what separates
-    the apple's goal from the banana's (measured: 0.02 against 0.09 on seed 11). The dual-arm
+    the apple's goal from the banana's (measured: 0.01 against 0.74 on seed 11). The dual-arm
     goal is not as close: the pulled drawer ends a centimetre or so off the single-arm tasks'
-    0.20 m, which the drawer front shows (0.13 and 0.16 on seed 11); it is still nearer the
-    single-arm apple goals than the banana's (0.22) is."""
+    0.20 m, which the drawer front shows (0.13 to both on seed 11); it is still nearer the
+    single-arm apple goals than the banana's (0.68) is."""
     seed = 11
     left = _goal_image("put_apple_in_bottom_drawer_left", seed)
     right = _goal_image("put_apple_in_bottom_drawer_right", seed)

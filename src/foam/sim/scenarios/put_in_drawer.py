@@ -57,7 +57,8 @@ class PutInDrawerOptions(CabinetOptions):
         lean_gain, max_lean: the placing tcp leans from vertical towards the far side by
             ``lean_gain`` rad per metre that the drop point lies across the arm's shoulder
             towards the other arm (at most ``max_lean``): a sideways-mounted arm reaches across
-            the midline that way; leaning more puts the wrist out against the cabinet's front.
+            the midline that way (leaning less, the left arm carried a bottle low over the drawer
+            front towards a cabinet right of the midline and pushed the drawer back in).
     """
 
     items: tuple[Item, ...] = (APPLE, BANANA, BLUE_BOTTLE, GREEN_BOTTLE)
@@ -70,10 +71,10 @@ class PutInDrawerOptions(CabinetOptions):
     park_spacing: float = 0.3
     rest_speed: float = 0.05
     grip_fraction: float = 0.5
-    drop_depth: float = 0.35
+    drop_depth: float = 0.25
     drop_gap: float = 0.02
     carry_margin: float = 0.03
-    lean_gain: float = 5.0
+    lean_gain: float = 8.0
     max_lean: float = 0.8
     timing: Timing = field(default_factory=lambda: Timing(reach=70, descend=35, grip=20, lift=50, transport=70,
                                                           retreat=30, home=70))
