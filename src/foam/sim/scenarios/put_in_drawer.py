@@ -53,12 +53,13 @@ class PutInDrawerOptions(CabinetOptions):
             robot than the middle: farther in, the placing arm's wrist meets the cabinet's
             front (link 5 on the carcass, a finger on the middle drawer's handle) as it lowers.
         drop_gap: height of the object's lowest point above the drawer floor when let go (m).
-        carry_margin: how far the carried object's bottom clears the drawer front (m).
+        carry_margin: how far the carried object's bottom clears the drawer front (m): with the
+            placing arm's lag as it reaches across the midline, 3 cm let the leaned blue bottle
+            clip the front and push the drawer in (6 of 50 dual episodes).
         lean_gain, max_lean: the placing tcp leans from vertical towards the far side by
             ``lean_gain`` rad per metre that the drop point lies across the arm's shoulder
             towards the other arm (at most ``max_lean``): a sideways-mounted arm reaches across
-            the midline that way (leaning less, the left arm carried a bottle low over the drawer
-            front towards a cabinet right of the midline and pushed the drawer back in).
+            the midline that way.
     """
 
     items: tuple[Item, ...] = (APPLE, BANANA, BLUE_BOTTLE, GREEN_BOTTLE)
@@ -73,7 +74,7 @@ class PutInDrawerOptions(CabinetOptions):
     grip_fraction: float = 0.5
     drop_depth: float = 0.25
     drop_gap: float = 0.02
-    carry_margin: float = 0.03
+    carry_margin: float = 0.05
     lean_gain: float = 8.0
     max_lean: float = 0.8
     timing: Timing = field(default_factory=lambda: Timing(reach=70, descend=35, grip=20, lift=50, transport=70,
