@@ -231,10 +231,10 @@ def test_left_right_and_dual_goal_images_look_alike():
     120×160, all from one seed (the scenarios' samplers draw the same cabinet and object pose).
 
     The left-arm and right-arm goals for the apple differ by less than a third of what separates
-    the apple's goal from the banana's (measured: 0.01 against 0.74 on seed 11). The dual-arm
+    the apple's goal from the banana's (measured: 0.03 against 0.60 on seed 11). The dual-arm
     goal is not as close: the pulled drawer ends a centimetre or so off the single-arm tasks'
-    0.20 m, which the drawer front shows (0.13 to both on seed 11); it is still nearer the
-    single-arm apple goals than the banana's (0.68) is."""
+    0.20 m, which the drawer front shows (0.13 and 0.14 on seed 11); it is still nearer the
+    single-arm apple goals than the banana's (0.53) is."""
     seed = 11
     left = _goal_image("put_apple_in_bottom_drawer_left", seed)
     right = _goal_image("put_apple_in_bottom_drawer_right", seed)
