@@ -138,6 +138,18 @@ def test_smoke_study_writes_the_report_with_tables_pairs_and_plot(smoke):
     assert (smoke / "report.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     timings = json.loads((smoke / "timings.json").read_text())
     assert set(timings["train"]) == set(timings["eval"]) == set(POLICIES) and timings["record"] > 0
+    assert set(timings["machines"]) == {"record", *(f"{s} {p}" for s in ("train", "eval") for p in POLICIES)}
+
+
+def test_wall_times_name_each_machine_when_the_stages_ran_on_several():
+    from foam.study.report import _timings_text
+
+    one = {"record": 60.0, "train": {"foam": 120.0}, "eval": {"foam": 30.0}, "machine": "A",
+           "machines": {"record": "A", "train foam": "A", "eval foam": "A"}}
+    assert _timings_text(one).endswith("eval foam 0.5 min. Machine: A.")
+    two = {**one, "train": {"foam": 120.0, "baku": 240.0}, "eval": {"foam": 30.0, "baku": 60.0},
+           "machines": {**one["machines"], "train baku": "B", "eval baku": "B"}}
+    assert _timings_text(two).endswith("Machines: A (record, train foam, eval foam); B (train baku, eval baku).")
 
 
 def test_study_keeps_only_the_last_checkpoint_and_no_partial_files(smoke):

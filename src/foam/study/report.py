@@ -278,14 +278,20 @@ def _minutes(seconds: float) -> str:
 def _timings_text(timings: Mapping[str, Any]) -> str:
     parts = []
     if "record" in timings:
-        parts.append(f"record {_minutes(timings['record'])}")
+        parts.append(("record", timings["record"]))
     for stage in ("train", "eval"):
         for name, seconds in timings.get(stage, {}).items():
-            parts.append(f"{stage} {name} {_minutes(seconds)}")
-    machine = timings.get("machine")
-    text = "Summed over every run of the study (resumed runs add up): " + ", ".join(parts) + "."
-    if machine:
-        text += f" Machine: {machine}."
+            parts.append((f"{stage} {name}", seconds))
+    text = ("Summed over every run of the study (resumed runs add up): "
+            + ", ".join(f"{key} {_minutes(seconds)}" for key, seconds in parts) + ".")
+    machines = timings.get("machines", {})
+    if len(set(machines.values())) > 1:  # wall times from different machines do not compare
+        stages: dict[str, list[str]] = {}
+        for key, _ in parts:
+            stages.setdefault(machines.get(key, "machine not recorded"), []).append(key)
+        text += " Machines: " + "; ".join(f"{machine} ({', '.join(keys)})" for machine, keys in stages.items()) + "."
+    elif timings.get("machine"):
+        text += f" Machine: {timings['machine']}."
     return text
 
 

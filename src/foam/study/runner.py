@@ -156,7 +156,10 @@ class _Timings:
                 self.data[stage] = self.data.get(stage, 0.0) + seconds
             else:
                 self.data[stage][name] = self.data[stage].get(name, 0.0) + seconds
-            self.data["machine"] = _machine()
+            # A study run one policy per call may span machines: each stage keeps its own.
+            machine = _machine()
+            self.data["machine"] = machine
+            self.data.setdefault("machines", {})[stage if name is None else f"{stage} {name}"] = machine
             _write_json(self.path, self.data)
 
 
