@@ -132,7 +132,7 @@ def _env_for(job: RecordJob):
     return _ENVS[key]
 
 
-def _rollout(env, seed: int, execution_noise: ExecutionNoise = ExecutionNoise()):
+def _rollout(env, seed: int, execution_noise: ExecutionNoise):
     """One expert episode with observations paired with the actions taken from them (ACT's
     convention); the goal image is the last recorded head frame."""
     from foam.sim.rollout import run_expert_episode
