@@ -362,6 +362,24 @@ def test_committed_studies_load_with_the_documented_scale():
         {k: v for k, v in vars(cpu.train).items() if k not in same}
 
 
+
+def test_object_study_is_cpu_toml_on_the_28_object_tasks():
+    from foam.sim.registry import select_tasks
+
+    cpu, objects = (load_study(REPO / "studies" / f"{name}.toml") for name in ("cpu", "cpu_objects"))
+    recorded, evaluated = (sorted(task.name for task in select_tasks(list(tasks)))
+                           for tasks in (objects.data.tasks, objects.eval.tasks))
+    assert len(recorded) == 28 and evaluated == recorded
+    assert {task.category for task in select_tasks(list(objects.eval.tasks))} == {"cabinet", "dual_arm", "locker",
+                                                                                 "others"}
+    # None of cpu.toml's tasks: its committed results stay what they are.
+    assert not set(recorded) & {task.name for task in select_tasks(list(cpu.eval.tasks))}
+    assert objects.names == cpu.names and objects.train == cpu.train
+    assert all(objects.policy(name) == cpu.policy(name) for name in cpu.names)
+    assert (objects.data.episodes, objects.data.size) == (cpu.data.episodes, cpu.data.size)
+    assert {k: v for k, v in vars(objects.eval).items() if k != "tasks"} == \
+        {k: v for k, v in vars(cpu.eval).items() if k != "tasks"}
+
 # --- foam train --keep-last ---------------------------------------------------------------------
 
 def test_keep_last_keeps_the_newest_checkpoints_and_still_resumes(fake_language, tmp_path):
