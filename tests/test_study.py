@@ -355,7 +355,8 @@ def test_committed_studies_load_with_the_documented_scale():
     assert paper.train.preset == "paper" and all(p.preset == "paper" for p in paper.policies)
     # The budget check is cpu.toml with twice the steps: same data, recipe and evaluation.
     budget = load_study(REPO / "studies" / "cpu_budget.toml")
-    assert budget.names == ["foam", "mt_act", "baku"] and budget.train.steps == 2 * cpu.train.steps
+    assert budget.names == ["foam", "mt_act", "baku", "gimg_act", "foam_no_fa"]
+    assert budget.train.steps == 2 * cpu.train.steps
     assert budget.data == cpu.data and budget.eval == cpu.eval
     assert all(budget.policy(name) == cpu.policy(name) for name in budget.names)
     same = {"steps", "save_every", "keep_last"}
