@@ -24,7 +24,8 @@ import numpy as np
 from foam.sim.expert import Plan, Waypoint
 from foam.sim.handles import Sim
 from foam.sim.ik import ArmIK, IKConfig, forward_tcp
-from foam.sim.props import Item, find_item, yaw_quat
+from foam.sim.items import Item, find_item
+from foam.sim.props import yaw_quat
 from foam.sim.robot import mount_pos
 from foam.sim.sampling import PoseRange, Range, uniform
 from foam.sim.scenario import TaskSpec

@@ -21,7 +21,8 @@ import numpy as np
 
 from foam.sim.expert import Plan
 from foam.sim.handles import Sim
-from foam.sim.props import BLACK_STAPLER, CAMERA, GREEN_STAPLER, HAMMER, Item, Locker
+from foam.sim.items import BLACK_STAPLER, CAMERA, GREEN_STAPLER, HAMMER, Item
+from foam.sim.props import Locker
 from foam.sim.sampling import PoseRange
 from foam.sim.scenario import Scenario, TaskSpec
 from foam.sim.scenarios.containers import (CONTAINER_SCENE, ContainerOptions, build_scene,

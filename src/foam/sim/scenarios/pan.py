@@ -16,7 +16,8 @@ import numpy as np
 
 from foam.sim.expert import Plan
 from foam.sim.handles import Sim
-from foam.sim.props import APPLE, DUCK, PIG, TEAPOT, Item, Pan
+from foam.sim.items import APPLE, DUCK, PIG, TEAPOT, Item
+from foam.sim.props import Pan
 from foam.sim.sampling import PoseRange
 from foam.sim.scenario import Scenario, TaskSpec
 from foam.sim.scenarios.containers import (CONTAINER_SCENE, ContainerOptions, ItemCluster, build_scene,

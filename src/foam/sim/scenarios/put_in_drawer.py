@@ -19,7 +19,8 @@ import numpy as np
 
 from foam.sim.expert import Plan, Waypoint
 from foam.sim.handles import Sim
-from foam.sim.props import APPLE, BANANA, BLUE_BOTTLE, GREEN_BOTTLE, Item, find_item, yaw_quat
+from foam.sim.items import APPLE, BANANA, BLUE_BOTTLE, GREEN_BOTTLE, Item, find_item
+from foam.sim.props import yaw_quat
 from foam.sim.robot import ARMS, mount_pos
 from foam.sim.sampling import PoseRange, Range, uniform
 from foam.sim.scenario import Scenario, TaskSpec
