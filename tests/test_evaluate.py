@@ -10,7 +10,6 @@ import pytest
 import torch
 
 import foam
-from foam import evaluate as evaluation
 from foam.data.record import record_seed
 from foam.evaluate import (
     EVAL_SEED_BASE,
@@ -24,6 +23,7 @@ from foam.policy.config import PolicyConfig, PolicyFeatures
 from foam.policy.language import EMBEDDING_DIM, InstructionTable
 from foam.policy.policy import FoamPolicy, NormalizationStats
 from foam.report import validate_results
+from foam.rollout import Roller
 from foam.sim.disturbance import Distractor
 from foam.sim.env import FoamEnv
 
@@ -166,14 +166,14 @@ def test_unstable_physics_is_a_recorded_failure(checkpoint, tmp_path, monkeypatc
 
 
 def test_a_raising_rollout_is_a_recorded_failure(checkpoint, tmp_path, monkeypatch):
-    predict = evaluation._Roller.predict
+    predict = Roller.predict
 
     def failing(self, observation, inputs):
         if self.aggregator.last_query_step == 4:
             raise FloatingPointError("policy produced NaN")
         return predict(self, observation, inputs)
 
-    monkeypatch.setattr(evaluation._Roller, "predict", failing)
+    monkeypatch.setattr(Roller, "predict", failing)
     run = evaluate(checkpoint, TASKS[:1], 2, tmp_path, **{**FAST, "videos": 1})
     for episode in run.results["tasks"][TASKS[0]]["episodes"]:
         assert episode["success"] is False

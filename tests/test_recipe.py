@@ -14,12 +14,13 @@ from foam.cli import UsageError, parse_overrides
 from foam.data.dataset import EpisodeDataset, crop_box, resize_frames
 from foam.data.episode import read_episode, read_info
 from foam.data.record import record
-from foam.evaluate import INSTRUCTIONS_FILE, _Roller, _Settings, evaluate
+from foam.evaluate import INSTRUCTIONS_FILE, evaluate
 from foam.goal.providers import OracleGoal
 from foam.policy.augment import drop_instructions, random_shift
 from foam.policy.config import POLICIES, PolicyConfig, PolicyFeatures
 from foam.policy.language import EMBEDDING_DIM, InstructionTable
 from foam.policy.policy import FoamPolicy, NormalizationStats
+from foam.rollout import Roller, RolloutSettings
 from foam.train import DATASET_FILE
 
 torch.set_num_threads(1)
@@ -307,10 +308,10 @@ def test_evaluation_feeds_the_policy_what_training_fed_it(policy_name, recorded,
             goal_image=sample["goal_image"] if c.goal_image else None)
     trained = policy.unnormalize_action(output.actions)[0].numpy()
 
-    settings = _Settings(checkpoint=tmp_path, goal=OracleGoal(), disturbance=None, agg_range=1,
+    settings = RolloutSettings(checkpoint=tmp_path, goal=OracleGoal(), disturbance=None, agg_range=1,
                          agg_lambda=0.0, query_every=1, max_steps=450, render_size=RECORD_SIZE,
                          bf16=False, device="cpu", threads=1, video_dir=None, video_suffix="")
-    roller = _Roller(settings)
+    roller = Roller(settings)
     info = read_info(recorded[0])
     env = roller.env(info.task)
     episode = read_episode(recorded[0], load_images=True)

@@ -57,8 +57,8 @@ KILLER = ENCODER_SOURCE + textwrap.dedent('''
         import foam.train as module
         owner, name = module._Run, "_step"
     else:
-        import foam.evaluate as module
-        owner, name = module._Roller, "run"
+        import foam.rollout as module
+        owner, name = module.Roller, "run"
     original, calls = getattr(owner, name), [0]
     def killing(self, *args):
         calls[0] += 1
