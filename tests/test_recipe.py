@@ -308,9 +308,10 @@ def test_evaluation_feeds_the_policy_what_training_fed_it(policy_name, recorded,
             goal_image=sample["goal_image"] if c.goal_image else None)
     trained = policy.unnormalize_action(output.actions)[0].numpy()
 
-    settings = RolloutSettings(checkpoint=tmp_path, goal=OracleGoal(), disturbance=None, agg_range=1,
-                         agg_lambda=0.0, query_every=1, max_steps=450, render_size=RECORD_SIZE,
-                         bf16=False, device="cpu", threads=1, video_dir=None, video_suffix="")
+    settings = RolloutSettings(checkpoint=tmp_path, goal=OracleGoal(), disturbance=None,
+                               agg_range=1, agg_lambda=0.0, query_every=1, max_steps=450,
+                               render_size=RECORD_SIZE, bf16=False, device="cpu", threads=1,
+                               video_dir=None, video_suffix="")
     roller = Roller(settings)
     info = read_info(recorded[0])
     env = roller.env(info.task)
