@@ -188,10 +188,18 @@ def test_report_rebuilds_from_the_small_committed_files_alone(smoke, tmp_path):
             shutil.copy(smoke / "results" / policy / name, copy / "results" / policy / name)
     assert cli.main(["study", "report", str(copy)]) == 0
     assert _report(copy) == _report(smoke)
+    # Its status says every stage is done (elsewhere), not that training waits.
+    status = study_status(copy)
+    assert status["state"] == "results only" and status["eta_s"] == 0
+    assert all(s["state"] == "done" for s in status["stages"])
+    assert status["stages"][0]["note"] == "recorded elsewhere: no data here"
+    assert "trained elsewhere" in format_status(status)
     # Without one policy's results the table says so instead of failing.
     shutil.rmtree(copy / "results" / "mt_act")
     report = rebuild_report(copy).report
     assert report["not_evaluated"] == ["mt_act"] and report["paired"]["baselines"] == {}
+    waiting = {s["stage"]: s["state"] for s in study_status(copy)["stages"]}
+    assert waiting["train foam"] == "done" and waiting["train mt_act"] == waiting["eval mt_act"] == "waiting"
 
 
 def test_evaluate_with_every_rollout_done_runs_none_and_writes_the_same_results(smoke, tmp_path):
@@ -219,7 +227,7 @@ def _killed_run(out: Path, where: str, count: int) -> None:
     assert completed.returncode == -signal.SIGKILL, completed.stderr[-3000:]
 
 
-def test_killed_mid_train_and_mid_eval_then_rerun_gives_the_same_report(smoke, tmp_path):
+def test_killed_mid_train_and_mid_eval_then_rerun_gives_the_same_report(smoke, tmp_path, capsys):
     out = tmp_path / "study"
     # The same recorded episodes (recording's own resume is tested in test_record).
     shutil.copytree(smoke / "data", out / "data", ignore=shutil.ignore_patterns(".*"))
@@ -244,8 +252,11 @@ def test_killed_mid_train_and_mid_eval_then_rerun_gives_the_same_report(smoke, t
     assert not (out / "results" / "foam" / "results.json").exists()
     assert {s["stage"]: s["state"] for s in study_status(out)["stages"]}["eval foam"] == "interrupted"
 
+    capsys.readouterr()
     run = run_study(SMOKE, out)
     assert run.skipped == ["record", "train foam"] and "eval foam" in run.done
+    said = capsys.readouterr().err
+    assert "[eval foam] 1 of 2 rollouts" in said and "starting the evaluation over" not in said
     assert _report(out) == _report(smoke)
     for policy in POLICIES:
         assert _results(out, policy) == _results(smoke, policy)
@@ -315,7 +326,11 @@ BAD_STUDIES = [
     ("[policies.mt_act]", "[policies.fooam]", "policies.fooam.policy is missing"),
     ('reference = "foam"', 'reference = "baku"', "study.reference = 'baku' is not one of the policies"),
     ("trials = 2", "trials = ", "is not valid TOML"),
-    ("[eval]", "[evaluation]", "evaluation is not a known key; known keys: data, eval, policies, study, train"),
+    ("[eval]", "[evaluation]", "evaluation is not a known key; known keys: data, eval, policies, select, study, train"),
+    ("[policies.foam]", "[select]\ntrials = 1\n[policies.foam]",
+     "select.trials = 1 has one checkpoint to choose from (train.keep_last = 1); raise train.keep_last"),
+    ("keep_last = 1", "keep_last = 2\n[select]\ntrials = 1\nseed = 1",
+     "select.seed = 1 runs seeds 1..1, which the evaluation uses too (0..1); choose a seed of at least 2"),
 ]
 
 
@@ -381,6 +396,69 @@ def test_object_study_is_cpu_toml_on_the_28_object_tasks():
     assert (objects.data.episodes, objects.data.size) == (cpu.data.episodes, cpu.data.size)
     assert {k: v for k, v in vars(objects.eval).items() if k != "tasks"} == \
         {k: v for k, v in vars(cpu.eval).items() if k != "tasks"}
+
+# --- checkpoint selection on validation seeds ----------------------------------------------------
+
+def test_kept_steps_are_the_candidates_training_leaves():
+    from foam.study.config import TrainSpec
+    from foam.study.runner import kept_steps
+
+    def kept(steps, save_every, keep_last):
+        return kept_steps(TrainSpec(preset="cpu", steps=steps, batch_size=2, save_every=save_every,
+                                    keep_last=keep_last))
+
+    assert kept(4, 2, 2) == [2, 4] and kept(4, 2, 1) == [4]
+    assert kept(12000, 3000, 3) == [6000, 9000, 12000]
+    assert kept(5, 2, 3) == [2, 4, 5]  # the last step is always saved
+
+
+def test_the_most_validation_successes_win_and_ties_go_to_the_later_step():
+    from foam.study.runner import choose_checkpoint
+
+    rows = [{"step": 2, "successes": 3}, {"step": 4, "successes": 5}, {"step": 6, "successes": 5},
+            {"step": 8, "successes": 1}]
+    assert choose_checkpoint(rows)["step"] == 6
+    assert choose_checkpoint(rows[:2] + rows[3:])["step"] == 4
+    with pytest.raises(StudyError, match="no checkpoint to choose from"):
+        choose_checkpoint([])
+
+
+def test_selection_evaluates_every_kept_checkpoint_on_its_own_seeds_and_the_best_one(smoke, tmp_path):
+    from foam.evaluate import EVAL_SEED_BASE
+    from foam.study.runner import choose_checkpoint
+
+    study = tmp_path / "select.toml"
+    study.write_text(SMOKE.read_text().replace("keep_last = 1", "keep_last = 2")
+                     + "\n[select]\ntrials = 1\nseed = 500\n")
+    out = tmp_path / "study"
+    shutil.copytree(smoke / "data", out / "data", ignore=shutil.ignore_patterns(".*"))
+    run = run_study(study, out, ["foam"])
+    assert run.done == ["train foam", "select foam 000002", "select foam 000004", "eval foam"]
+    res = out / "results" / "foam"
+    selection = json.loads((res / "selection.json").read_text())
+    assert [c["step"] for c in selection["candidates"]] == [2, 4]
+    for candidate in selection["candidates"]:
+        validation = json.loads((res / "select" / f"{candidate['step']:06d}" / "results.json").read_text())
+        assert validation["config"]["step"] == candidate["step"]
+        seeds = [e["seed"] for e in validation["tasks"]["open_top_drawer"]["episodes"]]
+        assert seeds == [EVAL_SEED_BASE + 500] and candidate["rollouts"] == 1
+        assert candidate["successes"] == validation["overall"]["all"]["successes"]
+    chosen = choose_checkpoint(selection["candidates"])["step"]
+    assert selection["chosen"] == chosen
+    # The test evaluation ran the chosen checkpoint on the usual seeds, and the report says so.
+    results = json.loads((res / "results.json").read_text())
+    assert results["config"]["step"] == chosen and results["config"]["seed"] == 0
+    assert {e["seed"] for e in results["tasks"]["open_top_drawer"]["episodes"]} == {EVAL_SEED_BASE, EVAL_SEED_BASE + 1}
+    report = json.loads((out / "report.json").read_text())
+    assert report["policies"]["foam"]["step"] == chosen
+    assert report["policies"]["foam"]["selection"]["chosen"] == chosen
+    assert "## Checkpoint selection" in (out / "report.md").read_text()
+    stages = {s["stage"]: s for s in study_status(out)["stages"]}
+    assert stages["select foam"]["state"] == "done" and stages["select foam"]["total"] == 2
+    assert stages["select mt_act"]["state"] == "waiting"
+    again = run_study(study, out, ["foam"])
+    assert again.done == [] and "select foam 000002" in again.skipped and "eval foam" in again.skipped
+
 
 # --- foam train --keep-last ---------------------------------------------------------------------
 

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 from foam.study.config import Study, load_study
 from foam.study.paired import mcnemar_exact
-from foam.study.runner import StudyError, format_status, rebuild_report, run_study, study_status
+from foam.study.runner import StudyError, rebuild_report, run_study
+from foam.study.status import format_status, study_status
 
 __all__ = ["Study", "StudyError", "format_status", "load_study", "mcnemar_exact", "rebuild_report",
            "run_study", "study_status"]

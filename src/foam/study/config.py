@@ -10,6 +10,9 @@ Layout (``studies/smoke.toml`` is the smallest complete example)::
               set = {KEY = VALUE} (``foam train --set`` overrides for every policy)
     [eval]    tasks (default: the data's), trials, goal, goal_source, seed, query_every,
               max_steps, render_size, agg_range, agg_lambda, videos
+    [select]  trials (0, the default: evaluate the last checkpoint), tasks (default: the
+              data's), seed: which kept checkpoint to evaluate, chosen on validation rollouts
+              from initial states the evaluation never uses
     [policies.NAME]   policy (default NAME), preset (default the train preset), set = {...}
                       (merged over [train].set)
 
@@ -31,7 +34,8 @@ from typing import Any
 from foam.errors import InputFileError
 from foam.policy.config import POLICIES, PRESETS, PolicyConfig, PolicyFeatures
 
-__all__ = ["DataSpec", "EvalSpec", "PolicySpec", "Study", "TrainSpec", "load_study", "parse_study"]
+__all__ = ["DataSpec", "EvalSpec", "PolicySpec", "SelectSpec", "Study", "TrainSpec", "load_study",
+           "parse_study"]
 
 GOALS = ("oracle", "none", "recorded", "generated")
 MIXED_PRECISIONS = ("no", "bf16")
@@ -87,6 +91,22 @@ class EvalSpec:
 
 
 @dataclass(frozen=True)
+class SelectSpec:
+    """Checkpoint selection on validation initial states; off when ``trials`` is 0.
+
+    Every checkpoint training kept (``train.keep_last`` of them, ``train.save_every`` apart)
+    runs ``trials`` rollouts per task of ``tasks`` from seeds ``seed + i``, disjoint from the
+    evaluation's, and the one with the most successes (ties: the later step) is evaluated. So
+    a policy whose success churns once its loss is flat is not reported at whichever step the
+    budget happened to end on, and the test seeds play no part in the choice.
+    """
+
+    trials: int = 0
+    tasks: tuple[str, ...] = ()  # empty: the data's tasks (the seen ones)
+    seed: int = 1_000_000
+
+
+@dataclass(frozen=True)
 class PolicySpec:
     """One row of the table: ``name`` is the label, ``policy`` which of the five it is."""
 
@@ -107,6 +127,7 @@ class Study:
     train: TrainSpec
     eval: EvalSpec
     policies: tuple[PolicySpec, ...]
+    select: SelectSpec = SelectSpec()
 
     def policy(self, name: str) -> PolicySpec:
         for spec in self.policies:
@@ -129,7 +150,7 @@ class Study:
         """
         mine, theirs = self.to_dict(), other.to_dict()
         found = []
-        for section in ("data", "train", "eval"):
+        for section in ("data", "train", "eval", "select"):
             for key, value in mine[section].items():
                 if key not in RUN_CONTROL and theirs[section].get(key) != value:
                     found.append(f"{section}.{key} = {theirs[section].get(key)!r} (now {value!r})")
@@ -287,7 +308,7 @@ def parse_study(path: str | Path, document: Mapping[str, Any]) -> Study:
     path = Path(path)
     root = _Table(path, "", document)
     sections = {name: _Table(path, name, root.get(name, {}))
-                for name in ("study", "data", "train", "eval")}
+                for name in ("study", "data", "train", "eval", "select")}
     policies_raw = root.get("policies", {})
     root.finish()
 
@@ -326,6 +347,21 @@ def parse_study(path: str | Path, document: Mapping[str, Any]) -> Study:
         e.fail("goal_source", f"= {evaluation.goal_source!r} is invalid", "give a path as a string")
     _check_tasks(e, "tasks", evaluation.tasks)
 
+    c = sections["select"]
+    selection = SelectSpec(trials=c.integer("trials", 0), tasks=c.strings("tasks", data.tasks),
+                           seed=c.integer("seed", SelectSpec.seed))
+    if selection.trials:
+        _check_tasks(c, "tasks", selection.tasks)
+        if train.keep_last < 2:
+            c.fail("trials", f"= {selection.trials} has one checkpoint to choose from (train.keep_last = "
+                   f"{train.keep_last})", "raise train.keep_last to the number of checkpoints to compare")
+        validation = range(selection.seed, selection.seed + selection.trials)
+        test = range(evaluation.seed, evaluation.seed + evaluation.trials)
+        if validation.start < test.stop and test.start < validation.stop:
+            c.fail("seed", f"= {selection.seed} runs seeds {validation.start}..{validation.stop - 1}, "
+                   f"which the evaluation uses too ({test.start}..{test.stop - 1})",
+                   f"choose a seed of at least {test.stop}")
+
     if not isinstance(policies_raw, Mapping) or not policies_raw:
         root.fail("policies", "declares no policy", "add a table per policy, e.g. [policies.foam]")
     policies = []
@@ -345,7 +381,7 @@ def parse_study(path: str | Path, document: Mapping[str, Any]) -> Study:
     for table in sections.values():
         table.finish()
     return Study(name=name, reference=reference, workers=workers, data=data, train=train,
-                 eval=evaluation, policies=tuple(policies))
+                 eval=evaluation, policies=tuple(policies), select=selection)
 
 
 def load_study(path: str | Path) -> Study:

@@ -29,6 +29,7 @@ STUDY_FILE = "study.toml"
 RESULTS_DIR = "results"
 RESULTS_FILE = "results.json"
 TRAINING_FILE = "training.json"
+SELECTION_FILE = "selection.json"
 TIMINGS_FILE = "timings.json"
 ALPHA = 0.05
 _GROUPS = {"all": CATEGORIES, "seen": SEEN_CATEGORIES, "unseen": ("unseen",)}
@@ -122,6 +123,12 @@ def build_report(out: str | Path, study: Study, timings: Mapping[str, Any] | Non
                          tasks=_task_table(r))
         training = out / RESULTS_DIR / spec.name / TRAINING_FILE
         entry["training"] = _training_summary(_read_json(training)) if training.is_file() else None
+        selection = out / RESULTS_DIR / spec.name / SELECTION_FILE
+        if selection.is_file():
+            chosen = _read_json(selection)
+            entry["selection"] = {key: chosen.get(key) for key in ("chosen", "seed", "trials", "tasks")}
+            entry["selection"]["candidates"] = [{k: c[k] for k in ("step", "successes", "rollouts")}
+                                                for c in chosen.get("candidates", [])]
         policies[spec.name] = entry
 
     reference = results[study.reference]
@@ -245,6 +252,17 @@ def report_markdown(report: Mapping[str, Any]) -> str:
         lines.append(f"| {claim['claim']} | {claim['first']} vs {claim['second']} | {claim['group']} | "
                      f"{diff} | {p} | {claim['verdict']} |")
 
+    selected = {name: e["selection"] for name, e in report["policies"].items() if e.get("selection")}
+    if selected:
+        lines += ["", "## Checkpoint selection", "",
+                  "Each kept checkpoint's successes on validation rollouts (seeds the tables above "
+                  "never use); the one with the most (ties: the later step) is the one evaluated.", "",
+                  "| policy | validation rollouts | successes by step | evaluated step |", "|---|---|---|---|"]
+        for name, chosen in selected.items():
+            steps = ", ".join(f"{c['step']}: {c['successes']}/{c['rollouts']}" for c in chosen["candidates"])
+            lines.append(f"| {name} | {chosen['trials']} per task of {len(chosen['tasks'] or ())} tasks, "
+                         f"seed {chosen['seed']} | {steps} | {chosen['chosen']} |")
+
     trained = {name: e["training"] for name, e in report["policies"].items() if e["training"]}
     if trained:
         lines += ["", "## Training", "",
@@ -279,7 +297,7 @@ def _timings_text(timings: Mapping[str, Any]) -> str:
     parts = []
     if "record" in timings:
         parts.append(("record", timings["record"]))
-    for stage in ("train", "eval"):
+    for stage in ("train", "select", "eval"):
         for name, seconds in timings.get(stage, {}).items():
             parts.append((f"{stage} {name}", seconds))
     text = ("Summed over every run of the study (resumed runs add up): "

@@ -9,6 +9,9 @@ The study folder ``DIR``::
                                    videos/) and training.json (the training log, summarised)
     DIR/results/<policy>/episodes.partial.jsonl
                                    finished rollouts of an evaluation that was interrupted
+    DIR/results/<policy>/select/<step>/, selection.json
+                                   with [select]: each kept checkpoint's validation rollouts,
+                                   and which checkpoint was evaluated
     DIR/timings.json               wall time of each stage, summed over runs; the machine
     DIR/run.json                   what the latest run is doing (read by ``foam study status``)
     DIR/report.json, report.md, report.png
@@ -16,10 +19,12 @@ The study folder ``DIR``::
 Stages. Recording is skipped for episode files already there (each is renamed into place only
 when whole). Then each policy in turn is trained and evaluated, so a run that is cut off
 keeps every policy it finished. Training stops at the study's step count and resumes from
-``checkpoints/last`` with the trainer's exact resume. Evaluation writes each finished rollout
-to ``episodes.partial.jsonl`` as it comes; a rerun hands those to ``evaluate(done=...)``,
-which runs only the others, so the merged results.json equals an uninterrupted run's (every
-rollout depends only on its task, seed and settings). The report is rebuilt at the end of
+``checkpoints/last`` with the trainer's exact resume. With ``[select]``, every checkpoint
+training kept is then evaluated on validation seeds and the best one (not the last) on the
+test seeds. Each evaluation writes each finished rollout to ``episodes.partial.jsonl`` as it
+comes; a rerun hands those to ``evaluate(done=...)``, which runs only the others, so the
+merged results.json equals an uninterrupted run's (every rollout depends only on its task,
+seed and settings). The report is rebuilt at the end of
 every run. A kill at any point (even SIGKILL) loses at most the work since the last
 checkpoint or rollout.
 
@@ -43,10 +48,11 @@ from pathlib import Path
 from typing import Any
 
 from foam.errors import reading
-from foam.study.config import RUN_CONTROL, Study, load_study
+from foam.study.config import RUN_CONTROL, Study, TrainSpec, load_study
 from foam.study.report import (
     RESULTS_DIR,
     RESULTS_FILE,
+    SELECTION_FILE,
     STUDY_FILE,
     TIMINGS_FILE,
     TRAINING_FILE,
@@ -54,10 +60,11 @@ from foam.study.report import (
     write_report,
 )
 
-__all__ = ["StudyError", "StudyRun", "format_status", "rebuild_report", "run_study", "study_status"]
+__all__ = ["StudyError", "StudyRun", "choose_checkpoint", "kept_steps", "rebuild_report", "run_study"]
 
 DATA_DIR, RUNS_DIR = "data", "runs"
 PARTIAL_FILE = "episodes.partial.jsonl"
+SELECT_DIR = "select"  # results/<policy>/select/<step>/: each candidate's validation rollouts
 RUN_STATE_FILE = "run.json"
 LOCK_FILE = ".lock"
 # train_log.jsonl fields that measure the machine, not the training: kept out of training.json
@@ -155,7 +162,8 @@ class _Timings:
             if name is None:
                 self.data[stage] = self.data.get(stage, 0.0) + seconds
             else:
-                self.data[stage][name] = self.data[stage].get(name, 0.0) + seconds
+                named = self.data.setdefault(stage, {})
+                named[name] = named.get(name, 0.0) + seconds
             # A study run one policy per call may span machines: each stage keeps its own.
             machine = _machine()
             self.data["machine"] = machine
@@ -321,45 +329,56 @@ def training_summary(run_dir: Path, steps: int, batch_size: int) -> dict[str, An
             "last_tenth_change": change, "log": log}
 
 
-def _eval_fingerprint(study: Study, checkpoint: Path) -> dict[str, Any]:
+@dataclass(frozen=True)
+class _Rollouts:
+    """One resumable evaluation of a checkpoint: the test evaluation or one selection candidate."""
+
+    label: str  # "eval foam", "select foam 006000": progress lines and timings.json
+    checkpoint: Path
+    tasks: list[str]
+    trials: int
+    seed: int
+    videos: int
+    res_dir: Path
+
+
+def _eval_fingerprint(study: Study, job: _Rollouts) -> dict[str, Any]:
+    """What the partial file's header must equal for its rollouts to be kept, as JSON reads
+    it back (tuples become lists: compared unconverted, no header ever matched)."""
     settings = {k: v for k, v in study.to_dict()["eval"].items() if k not in RUN_CONTROL}
-    return {"checkpoint": str(checkpoint), **settings}
+    return json.loads(json.dumps({**settings, "checkpoint": str(job.checkpoint), "tasks": job.tasks,
+                                  "trials": job.trials, "seed": job.seed}))
 
 
-def _results_match(path: Path, checkpoint: Path, tasks: list[str], study: Study) -> bool:
+def _results_match(job: _Rollouts, study: Study) -> bool:
     try:
-        config = json.loads(path.read_text())["config"]
+        config = json.loads((job.res_dir / RESULTS_FILE).read_text())["config"]
     except (OSError, ValueError, KeyError, TypeError):
         return False
-    e = study.eval
-    return (config.get("checkpoint") == str(checkpoint) and config.get("tasks") == tasks
-            and config.get("trials") == e.trials and config.get("seed") == e.seed
-            and config.get("max_steps") == e.max_steps)
+    return (config.get("checkpoint") == str(job.checkpoint) and config.get("tasks") == job.tasks
+            and config.get("trials") == job.trials and config.get("seed") == job.seed
+            and config.get("max_steps") == study.eval.max_steps)
 
 
-def _eval_stage(study: Study, name: str, out: Path, timings: _Timings, run: StudyRun) -> None:
-    from foam.evaluate import resolve_checkpoint
-    from foam.sim.registry import select_tasks
-
-    e = study.eval
-    checkpoint = resolve_checkpoint(out / RUNS_DIR / name)
-    tasks = [spec.name for spec in select_tasks(list(e.tasks))]
-    res_dir = out / RESULTS_DIR / name
-    if _results_match(res_dir / RESULTS_FILE, checkpoint, tasks, study):
+def _rollouts(study: Study, job: _Rollouts, timings: _Timings, run: StudyRun) -> None:
+    """Evaluate ``job`` into its folder, or finish an interrupted evaluation of it."""
+    res_dir = job.res_dir
+    if _results_match(job, study):
         (res_dir / PARTIAL_FILE).unlink(missing_ok=True)  # a kill between results.json and its removal
-        _say(f"[eval {name}] done: {res_dir / RESULTS_FILE}")
-        run.skipped.append(f"eval {name}")
+        _say(f"[{job.label}] done: {res_dir / RESULTS_FILE}")
+        run.skipped.append(job.label)
         return
     from tqdm import tqdm
 
     from foam.evaluate import evaluate
 
+    e = study.eval
     partial = res_dir / PARTIAL_FILE
-    header = _eval_fingerprint(study, checkpoint)
+    header = _eval_fingerprint(study, job)
     lines = _jsonl(partial)
     done = [line["record"] for line in lines[1:] if "record" in line]
     if lines and lines[0].get("header") != header:
-        _say(f"[eval {name}] {partial} is from other settings: starting the evaluation over")
+        _say(f"[{job.label}] {partial} is from other settings: starting the evaluation over")
         done = []
     # Rewritten whole, so a line torn by a kill never runs into the next record.
     res_dir.mkdir(parents=True, exist_ok=True)
@@ -367,11 +386,12 @@ def _eval_stage(study: Study, name: str, out: Path, timings: _Timings, run: Stud
     temp.write_text("".join(json.dumps(line) + "\n" for line in
                             [{"header": header}, *({"record": r} for r in done)]), encoding="utf-8")
     os.replace(temp, partial)
-    total = len(tasks) * e.trials
-    _say(f"[eval {name}] {total - len(done)} of {total} rollouts ({e.trials} per task of {len(tasks)} tasks) "
-         f"into {res_dir}")
-    with timings.stage("eval", name), partial.open("a", encoding="utf-8") as log, \
-            tqdm(total=total, initial=len(done), desc=f"eval {name}", unit="ep", file=sys.stderr,
+    total = len(job.tasks) * job.trials
+    _say(f"[{job.label}] {total - len(done)} of {total} rollouts ({job.trials} per task of {len(job.tasks)} "
+         f"tasks) into {res_dir}")
+    stage, name = job.label.split(" ", 1)
+    with timings.stage(stage, name), partial.open("a", encoding="utf-8") as log, \
+            tqdm(total=total, initial=len(done), desc=job.label, unit="ep", file=sys.stderr,
                  disable=None) as bar:
         def keep(record: Mapping[str, Any]) -> None:
             log.write(json.dumps({"record": record, "t": time.time()}) + "\n")
@@ -379,12 +399,72 @@ def _eval_stage(study: Study, name: str, out: Path, timings: _Timings, run: Stud
             os.fsync(log.fileno())
             bar.update(1)
 
-        evaluate(checkpoint, tasks, e.trials, res_dir, goal=e.goal, goal_source=e.goal_source,
-                 agg_range=e.agg_range, agg_lambda=e.agg_lambda, query_every=e.query_every, seed=e.seed,
-                 workers=study.workers, videos=e.videos, max_steps=e.max_steps, render_size=e.render_size,
+        evaluate(job.checkpoint, job.tasks, job.trials, res_dir, goal=e.goal, goal_source=e.goal_source,
+                 agg_range=e.agg_range, agg_lambda=e.agg_lambda, query_every=e.query_every, seed=job.seed,
+                 workers=study.workers, videos=job.videos, max_steps=e.max_steps, render_size=e.render_size,
                  progress=keep, done=done)
     partial.unlink()
-    run.done.append(f"eval {name}")
+    run.done.append(job.label)
+
+
+def kept_steps(train: TrainSpec) -> list[int]:
+    """The checkpoint steps a finished training run keeps (every save_every, the last step,
+    the newest keep_last of them): the candidates of checkpoint selection."""
+    saved = sorted({*range(train.save_every, train.steps + 1, train.save_every), train.steps})
+    return saved[-train.keep_last:]
+
+
+def _candidates(study: Study, run_dir: Path) -> list[Path]:
+    """The step checkpoints a finished training run kept, oldest first."""
+    folders = [run_dir / "checkpoints" / f"{step:06d}" for step in kept_steps(study.train)]
+    missing = [f for f in folders if not (f / "config.json").is_file()]
+    if missing:
+        raise StudyError(f"{missing[0]} is missing, and checkpoint selection compares it; delete "
+                         f"{run_dir} to retrain, or set [select] trials = 0 in a new study folder")
+    return folders
+
+
+def choose_checkpoint(candidates: Sequence[Mapping[str, Any]]) -> Mapping[str, Any]:
+    """The candidate with the most validation successes; ties go to the later step."""
+    if not candidates:
+        raise StudyError("no checkpoint to choose from; train the policy first")
+    return max(candidates, key=lambda c: (c["successes"], c["step"]))
+
+
+def _select_stage(study: Study, name: str, out: Path, timings: _Timings, run: StudyRun) -> Path:
+    """Evaluate every kept checkpoint on the validation seeds; the chosen one's folder."""
+    from foam.sim.registry import select_tasks
+
+    s = study.select
+    tasks = [spec.name for spec in select_tasks(list(s.tasks))]
+    res_dir = out / RESULTS_DIR / name
+    rows = []
+    for checkpoint in _candidates(study, out / RUNS_DIR / name):
+        job = _Rollouts(f"select {name} {checkpoint.name}", checkpoint, tasks, s.trials, s.seed, 0,
+                        res_dir / SELECT_DIR / checkpoint.name)
+        _rollouts(study, job, timings, run)
+        overall = json.loads((job.res_dir / RESULTS_FILE).read_text())["overall"]["all"]
+        rows.append({"step": int(checkpoint.name), "checkpoint": str(checkpoint),
+                     "successes": overall["successes"], "rollouts": overall["trials"]})
+    chosen = choose_checkpoint(rows)
+    _write_json(res_dir / SELECTION_FILE, {
+        "rule": "most successes on the validation seeds; ties go to the later step",
+        "tasks": tasks, "trials": s.trials, "seed": s.seed, "candidates": rows, "chosen": chosen["step"]})
+    _say(f"[select {name}] step {chosen['step']}: " + ", ".join(
+        f"{r['step']} {r['successes']}/{r['rollouts']}" for r in rows))
+    return Path(chosen["checkpoint"])
+
+
+def _eval_stage(study: Study, name: str, out: Path, timings: _Timings, run: StudyRun,
+                checkpoint: Path | None = None) -> None:
+    from foam.evaluate import resolve_checkpoint
+    from foam.sim.registry import select_tasks
+
+    e = study.eval
+    tasks = [spec.name for spec in select_tasks(list(e.tasks))]
+    checkpoint = checkpoint or resolve_checkpoint(out / RUNS_DIR / name)
+    _rollouts(study, _Rollouts(f"eval {name}", checkpoint, tasks, e.trials, e.seed, e.videos,
+                               out / RESULTS_DIR / name), timings, run)
 
 
 # --- entry points ---------------------------------------------------------------------------------
@@ -417,8 +497,12 @@ def run_study(study_path: str | Path, out: str | Path, policies: Sequence[str] |
         for name in names:
             stage(f"train {name}")
             _train_stage(study, name, out, timings, run, instruction_table)
+            chosen = None
+            if study.select.trials:
+                stage(f"select {name}")
+                chosen = _select_stage(study, name, out, timings, run)
             stage(f"eval {name}")
-            _eval_stage(study, name, out, timings, run)
+            _eval_stage(study, name, out, timings, run, chosen)
         stage("report")
         run.report = write_report(out, study, dict(timings.data))
         state["finished"] = True
@@ -427,7 +511,7 @@ def run_study(study_path: str | Path, out: str | Path, policies: Sequence[str] |
     return run
 
 
-def _study_in(out: Path) -> Study:
+def study_in(out: Path) -> Study:
     if not (out / STUDY_FILE).is_file():
         raise StudyError(f"{out} is not a study folder (it has no {STUDY_FILE}); "
                          "give the folder a `foam study run ... --out DIR` wrote")
@@ -437,129 +521,8 @@ def _study_in(out: Path) -> Study:
 def rebuild_report(out: str | Path) -> Report:
     """Rebuild report.json/md/png from the study folder alone (its study.toml and results)."""
     out = Path(out)
-    study = _study_in(out)
+    study = study_in(out)
     timings = {}
     if (out / TIMINGS_FILE).is_file():
         timings = _read_json(out / TIMINGS_FILE, "delete it (it only holds wall times) and rebuild")
     return write_report(out, study, timings)
-
-
-def _rate_from_stamps(stamps: list[float]) -> float | None:
-    """Seconds per item from the times items finished, None with fewer than two."""
-    stamps = sorted(stamps)
-    return (stamps[-1] - stamps[0]) / (len(stamps) - 1) if len(stamps) >= 2 else None
-
-
-def study_status(out: str | Path) -> dict[str, Any]:
-    """What is done, what runs, and an ETA, from the folder's files alone (no torch)."""
-    from foam.data.record import episode_path
-    from foam.sim.registry import select_tasks
-
-    out = Path(out)
-    study = _study_in(out)
-    running = _lock_held(out)
-    state = _run_state(out)
-    timings = _Timings(out).data if (out / TIMINGS_FILE).is_file() else {"train": {}, "eval": {}}
-    if running:
-        overall = "running"
-    elif state.get("finished"):
-        overall = "finished"
-    elif state:
-        overall = "interrupted"
-    else:
-        overall = "not started"
-    current = state.get("stage") if running else None
-
-    stages: list[dict[str, Any]] = []
-    files = [episode_path(out / DATA_DIR, t.name, i) for t in select_tasks(list(study.data.tasks))
-             for i in range(study.data.episodes)]
-    there = [f for f in files if f.exists()]
-    per_file = _rate_from_stamps([f.stat().st_mtime for f in there][-20:])
-    stages.append({"stage": "record", "done": len(there), "total": len(files), "unit": "episodes",
-                   "eta_s": 0.0 if len(there) == len(files) else
-                   (None if per_file is None else per_file * (len(files) - len(there)))})
-
-    eval_tasks = select_tasks(list(study.eval.tasks))
-    rollouts = len(eval_tasks) * study.eval.trials
-    step_times, rollout_times = {}, {}
-    progress = {}
-    for spec in study.policies:
-        run_dir = out / RUNS_DIR / spec.name
-        log = _jsonl(run_dir / "train_log.jsonl")
-        step = _trained_step(run_dir) or 0
-        logged = max([r.get("step", 0) for r in log], default=0)
-        times = [r["step_time_s"] for r in log[-5:] if "step_time_s" in r]
-        if times:
-            step_times[spec.name] = sum(times) / len(times)
-        res = out / RESULTS_DIR / spec.name
-        if (res / RESULTS_FILE).is_file() and not (res / PARTIAL_FILE).exists():
-            evaluated, stamps = rollouts, []
-            seconds = timings.get("eval", {}).get(spec.name)
-            if seconds:
-                rollout_times[spec.name] = seconds / rollouts
-        else:
-            lines = [line for line in _jsonl(res / PARTIAL_FILE) if "record" in line]
-            evaluated, stamps = len(lines), [line["t"] for line in lines if "t" in line]
-            rate = _rate_from_stamps(stamps)
-            if rate is not None:
-                rollout_times[spec.name] = rate
-        progress[spec.name] = (step, logged, evaluated)
-
-    def mean(values: Mapping[str, float]) -> float | None:
-        return sum(values.values()) / len(values) if values else None
-
-    steps = study.train.steps
-    for spec in study.policies:
-        step, logged, evaluated = progress[spec.name]
-        per_step = step_times.get(spec.name, mean(step_times))
-        shown = max(step, logged) if current == f"train {spec.name}" else step
-        stages.append({"stage": f"train {spec.name}", "done": shown, "total": steps, "unit": "steps",
-                       "eta_s": 0.0 if step >= steps else (None if per_step is None else per_step * (steps - shown))})
-        per_rollout = rollout_times.get(spec.name, mean(rollout_times))
-        stages.append({"stage": f"eval {spec.name}", "done": evaluated, "total": rollouts, "unit": "rollouts",
-                       "eta_s": 0.0 if evaluated >= rollouts else
-                       (None if per_rollout is None else per_rollout * (rollouts - evaluated))})
-    for entry in stages:
-        entry["state"] = ("done" if entry["done"] >= entry["total"] else
-                          "running" if entry["stage"] == current else
-                          "interrupted" if entry["done"] else "waiting")
-    left = [s for s in stages if s["state"] != "done"]
-    known = [s["eta_s"] for s in left if s["eta_s"] is not None]
-    report = out / "report.json"
-    return {
-        "dir": str(out), "study": study.name, "state": overall, "pid": state.get("pid") if running else None,
-        "stage": current, "stages": stages,
-        "report": str(report) if report.is_file() else None,
-        "eta_s": sum(known) if len(known) == len(left) else None,
-        "eta_known_s": sum(known), "stages_without_estimate": [s["stage"] for s in left if s["eta_s"] is None],
-        "timings": timings,
-    }
-
-
-def _duration(seconds: float) -> str:
-    if seconds < 90:
-        return f"{seconds:.0f} s"
-    if seconds < 5400:
-        return f"{seconds / 60:.0f} min"
-    return f"{seconds / 3600:.1f} h"
-
-
-def format_status(status: Mapping[str, Any]) -> str:
-    """The lines ``foam study status`` prints."""
-    head = f"study {status['study']} in {status['dir']}: {status['state']}"
-    if status["pid"]:
-        head += f" (pid {status['pid']}, {status['stage']})"
-    lines = [head]
-    width = max(len(s["stage"]) for s in status["stages"])
-    for s in status["stages"]:
-        eta = "" if s["state"] == "done" else (
-            ", ETA unknown" if s["eta_s"] is None else f", ~{_duration(s['eta_s'])} left")
-        lines.append(f"  {s['stage']:<{width}}  {s['done']:>5}/{s['total']:<5} {s['unit']:<8}  {s['state']}{eta}")
-    lines.append(f"  report: {status['report'] or 'not written yet'}")
-    if not status["stages_without_estimate"]:
-        lines.append("ETA: done" if status["eta_s"] == 0 else f"ETA: {_duration(status['eta_s'])} for what is left")
-    else:
-        lines.append(f"ETA: at least {_duration(status['eta_known_s'])}; no estimate yet for "
-                     f"{', '.join(status['stages_without_estimate'])} (one finished step or rollout gives one)")
-    return "\n".join(lines)
-
