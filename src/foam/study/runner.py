@@ -333,13 +333,18 @@ def training_summary(run_dir: Path, steps: int, batch_size: int) -> dict[str, An
 class _Rollouts:
     """One resumable evaluation of a checkpoint: the test evaluation or one selection candidate."""
 
-    label: str  # "eval foam", "select foam 006000": progress lines and timings.json
+    stage: str  # "eval" or "select": timings.json's section
+    name: str  # "foam", "foam 006000": its entry there
     checkpoint: Path
     tasks: list[str]
     trials: int
     seed: int
     videos: int
     res_dir: Path
+
+    @property
+    def label(self) -> str:
+        return f"{self.stage} {self.name}"
 
 
 def _eval_fingerprint(study: Study, job: _Rollouts) -> dict[str, Any]:
@@ -389,8 +394,7 @@ def _rollouts(study: Study, job: _Rollouts, timings: _Timings, run: StudyRun) ->
     total = len(job.tasks) * job.trials
     _say(f"[{job.label}] {total - len(done)} of {total} rollouts ({job.trials} per task of {len(job.tasks)} "
          f"tasks) into {res_dir}")
-    stage, name = job.label.split(" ", 1)
-    with timings.stage(stage, name), partial.open("a", encoding="utf-8") as log, \
+    with timings.stage(job.stage, job.name), partial.open("a", encoding="utf-8") as log, \
             tqdm(total=total, initial=len(done), desc=job.label, unit="ep", file=sys.stderr,
                  disable=None) as bar:
         def keep(record: Mapping[str, Any]) -> None:
@@ -440,7 +444,7 @@ def _select_stage(study: Study, name: str, out: Path, timings: _Timings, run: St
     res_dir = out / RESULTS_DIR / name
     rows = []
     for checkpoint in _candidates(study, out / RUNS_DIR / name):
-        job = _Rollouts(f"select {name} {checkpoint.name}", checkpoint, tasks, s.trials, s.seed, 0,
+        job = _Rollouts("select", f"{name} {checkpoint.name}", checkpoint, tasks, s.trials, s.seed, 0,
                         res_dir / SELECT_DIR / checkpoint.name)
         _rollouts(study, job, timings, run)
         overall = json.loads((job.res_dir / RESULTS_FILE).read_text())["overall"]["all"]
@@ -463,7 +467,7 @@ def _eval_stage(study: Study, name: str, out: Path, timings: _Timings, run: Stud
     e = study.eval
     tasks = [spec.name for spec in select_tasks(list(e.tasks))]
     checkpoint = checkpoint or resolve_checkpoint(out / RUNS_DIR / name)
-    _rollouts(study, _Rollouts(f"eval {name}", checkpoint, tasks, e.trials, e.seed, e.videos,
+    _rollouts(study, _Rollouts("eval", name, checkpoint, tasks, e.trials, e.seed, e.videos,
                                out / RESULTS_DIR / name), timings, run)
 
 

@@ -35,6 +35,15 @@ def _trained_to(training_file: Path) -> int:
         return 0
 
 
+def _rollouts_done(folder: Path, total: int) -> tuple[int, list[float]]:
+    """How many of an evaluation's ``total`` rollouts in ``folder`` finished, and when (the
+    partial file's stamps; none once results.json is whole)."""
+    if (folder / RESULTS_FILE).is_file() and not (folder / PARTIAL_FILE).exists():
+        return total, []
+    lines = [line for line in _jsonl(folder / PARTIAL_FILE) if "record" in line]
+    return len(lines), [line["t"] for line in lines if "t" in line]
+
+
 def _rate_from_stamps(stamps: list[float]) -> float | None:
     """Seconds per item from the times items finished, None with fewer than two."""
     stamps = sorted(stamps)
@@ -73,7 +82,9 @@ def study_status(out: str | Path) -> dict[str, Any]:
     eval_tasks = select_tasks(list(study.eval.tasks))
     rollouts = len(eval_tasks) * study.eval.trials
     select = study.select
-    select_rollouts = len(select_tasks(list(select.tasks))) * select.trials * len(kept_steps(study.train))
+    candidates = kept_steps(study.train) if select.trials else []
+    per_candidate = len(select_tasks(list(select.tasks))) * select.trials
+    select_rollouts = per_candidate * len(candidates)
     step_times, rollout_times = {}, {}
     progress = {}
     trained_elsewhere = set()
@@ -90,26 +101,15 @@ def study_status(out: str | Path) -> dict[str, Any]:
         if times:
             step_times[spec.name] = sum(times) / len(times)
         res = out / RESULTS_DIR / spec.name
-        if (res / RESULTS_FILE).is_file() and not (res / PARTIAL_FILE).exists():
-            evaluated, stamps = rollouts, []
-            seconds = timings.get("eval", {}).get(spec.name)
-            if seconds:
-                rollout_times[spec.name] = seconds / rollouts
-        else:
-            lines = [line for line in _jsonl(res / PARTIAL_FILE) if "record" in line]
-            evaluated, stamps = len(lines), [line["t"] for line in lines if "t" in line]
-            rate = _rate_from_stamps(stamps)
-            if rate is not None:
-                rollout_times[spec.name] = rate
-        selected = 0
-        if select.trials:
-            for folder in sorted((res / SELECT_DIR).glob("*")):
-                if (folder / RESULTS_FILE).is_file() and not (folder / PARTIAL_FILE).exists():
-                    selected += len(select_tasks(list(select.tasks))) * select.trials
-                else:
-                    selected += len([line for line in _jsonl(folder / PARTIAL_FILE) if "record" in line])
-            if (res / SELECTION_FILE).is_file():
-                selected = select_rollouts
+        evaluated, stamps = _rollouts_done(res, rollouts)
+        seconds = timings.get("eval", {}).get(spec.name)
+        rate = seconds / rollouts if evaluated == rollouts and seconds else _rate_from_stamps(stamps)
+        if rate is not None:
+            rollout_times[spec.name] = rate
+        selected = sum(_rollouts_done(res / SELECT_DIR / f"{candidate:06d}", per_candidate)[0]
+                       for candidate in candidates)
+        if (res / SELECTION_FILE).is_file():  # committed without its candidates' results
+            selected = select_rollouts
         progress[spec.name] = (step, logged, evaluated, selected)
 
     def mean(values: Mapping[str, float]) -> float | None:
