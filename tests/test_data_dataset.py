@@ -148,6 +148,33 @@ def test_memory_mapped_and_pickled_datasets_give_the_same_samples(files: list[Pa
                 torch.testing.assert_close(other[index][key], value)
 
 
+def test_goal_difference_is_the_goal_minus_its_episodes_first_head_frame(tmp_path: Path) -> None:
+    rng = np.random.default_rng(1)
+    files = []
+    for index, corner in enumerate(((0, 0), (24, 32))):
+        episode = synthetic_episode(rng, length=20, image_size=(48, 64), cameras=("wrist_left", "head"))
+        last = episode.images["head"][-1]
+        last[corner[0]:corner[0] + 24, corner[1]:corner[1] + 32] = 255  # the "task" whitens a quarter
+        episode.goal_image = last
+        files.append(write_episode(tmp_path / f"ep{index}.hdf5", episode))
+    plain = make_dataset(files, cameras=("wrist_left", "head"))
+    difference = make_dataset(files, cameras=("wrist_left", "head"), goal_difference=True)
+    for index in (0, 7, 20, 39):
+        start = 0 if index < 20 else 20
+        first = plain[start]["images"][1]  # the head camera is second here
+        expected = (plain[index]["goal_image"] - first) / 2 + 0.5
+        assert torch.allclose(difference[index]["goal_image"], expected, atol=1e-6)
+        assert torch.equal(difference[index]["images"], plain[index]["images"])
+    # Each episode's difference is gray (up to the video codec's error in the frames) except in
+    # the quarter its task changed.
+    top_left, bottom_right = difference[0]["goal_image"], difference[20]["goal_image"]
+    gray = torch.tensor(0.5)
+    assert (top_left[:, :11, :15] > 0.55).all() and torch.allclose(top_left[:, 13:, 17:], gray, atol=0.03)
+    assert (bottom_right[:, 13:, 17:] > 0.55).all() and torch.allclose(bottom_right[:, :11, :15], gray, atol=0.03)
+    with pytest.raises(ValueError, match="add 'head' to cameras"):
+        make_dataset(files, cameras=("wrist_left",), goal_difference=True)
+
+
 def test_unknown_camera_or_task_is_refused(files: list[Path]) -> None:
     with pytest.raises(ValueError, match=r"cameras \['wrist_right'\] are not recorded"):
         make_dataset(files, cameras=("wrist_right",))

@@ -26,6 +26,7 @@ from foam.train import DATASET_FILE
 torch.set_num_threads(1)
 
 TASK = "pick_left_red_block"
+GOAL_POLICIES = [name for name in POLICIES if PolicyConfig.preset(name, "cpu").goal_image]
 RECORD_SIZE = (48, 64)
 CROP = (0.25, 0.125, 0.5, 0.75)
 
@@ -53,6 +54,18 @@ def test_resize_with_crop_is_crop_then_resize():
 def test_features_refuse_a_crop_outside_the_frame(crop):
     with pytest.raises(ValueError, match="crop"):
         PolicyFeatures(crop=crop)
+
+
+def test_goal_difference_needs_the_head_camera_and_survives_the_round_trip():
+    with pytest.raises(ValueError, match="goal_difference"):
+        PolicyFeatures(cameras=("left_wrist",), goal_difference=True)
+    config = PolicyConfig.preset("foam", "cpu_precise")
+    config = dataclasses.replace(config, features=dataclasses.replace(config.features, goal_difference=True))
+    assert PolicyConfig.from_json(config.to_json()).features.goal_difference is True
+    # Checkpoints written before the field existed read back without it.
+    data = config.to_dict()
+    del data["features"]["goal_difference"]
+    assert PolicyConfig.from_dict(data).features.goal_difference is False
 
 
 def test_crop_survives_the_config_round_trip():
@@ -276,7 +289,8 @@ def _checkpoint(directory, config, files, table):
     dataset = EpisodeDataset(files, chunk_size=config.features.chunk_size,
                              image_size=config.features.image_size,
                              instruction_embeddings=table, cameras=config.features.cameras,
-                             crop=config.features.crop)
+                             crop=config.features.crop,
+                             goal_difference=config.features.goal_difference)
     batch = torch.utils.data.default_collate([dataset[i] for i in (0, 100, 200, 300)])
     with torch.no_grad():
         for _ in range(3):
@@ -292,9 +306,21 @@ def test_evaluation_feeds_the_policy_what_training_fed_it(policy_name, recorded,
     """On a training episode's first frame, the evaluator's path (env restored to the episode's
     initial state, oracle goal, instruction table, encode-once goal, resize/crop, stats) predicts
     the chunk that the training forward pass predicts at the latent's prior mean."""
+    _check_evaluation_matches_training(policy_name, recorded, tmp_path, goal_difference=False)
+
+
+@pytest.mark.parametrize("policy_name", GOAL_POLICIES)
+def test_evaluation_feeds_the_goal_difference_that_training_fed(policy_name, recorded, tmp_path):
+    """The same with the goal fed as its difference from the first head frame: the evaluator
+    takes its reference from the rollout's first observation, training from the episode's."""
+    _check_evaluation_matches_training(policy_name, recorded, tmp_path, goal_difference=True)
+
+
+def _check_evaluation_matches_training(policy_name, recorded, tmp_path, goal_difference):
     cameras = ("head", "left_wrist")
     config = _tiny_config(policy_name, instruction_norm=True)
-    features = dataclasses.replace(config.features, cameras=cameras, crop=CROP)
+    features = dataclasses.replace(config.features, cameras=cameras, crop=CROP,
+                                   goal_difference=goal_difference)
     config = dataclasses.replace(config, features=features)
     table = InstructionTable.build([read_info(recorded[0]).instruction, "Pick the right red block"])
     policy, dataset = _checkpoint(tmp_path, config, recorded, table)
@@ -322,7 +348,14 @@ def test_evaluation_feeds_the_policy_what_training_fed_it(policy_name, recorded,
         assert np.array_equal(observation["images"][camera], episode.images[camera][0])
     if config.goal_image:
         assert np.array_equal(goal, episode.goal_image)
-    evaluated = roller.predict(observation, roller.episode_inputs(info.instruction, goal))
+    inputs = roller.episode_inputs(info.instruction, goal, observation["images"]["head"])
+    if goal_difference:
+        with pytest.raises(ValueError, match="first_frame"):
+            roller.episode_inputs(info.instruction, goal)
+        # A wrong reference (the goal itself: no change anywhere) fails the check below.
+        wrong = roller.episode_inputs(info.instruction, goal, goal)
+        assert np.abs(roller.predict(observation, wrong) - trained).max() > 1e-4
+    evaluated = roller.predict(observation, inputs)
     roller.close()
     assert np.abs(evaluated - trained).max() < 1e-4
 

@@ -132,14 +132,25 @@ class Roller:
             return self.torch.autocast(self.device.type, dtype=self.torch.bfloat16)
         return contextlib.nullcontext()
 
-    def episode_inputs(self, instruction: str, goal: np.ndarray | None) -> dict[str, Any]:
-        """What stays fixed for a rollout: the instruction embedding and the encoded goal."""
+    def episode_inputs(self, instruction: str, goal: np.ndarray | None,
+                       first_frame: np.ndarray | None = None) -> dict[str, Any]:
+        """What stays fixed for a rollout: the instruction embedding and the encoded goal.
+        ``first_frame`` is the rollout's first head frame, the goal's reference for a policy
+        trained with ``features.goal_difference``."""
         inputs = {}
         if self.instructions is not None:
             embedding = np.asarray(self.instructions[instruction], dtype=np.float32)
             inputs["instruction_embedding"] = self.torch.from_numpy(embedding)[None].to(self.device)
         if self.uses_goal:
-            goal_batch = {**inputs, "goal_image": self._pixels(goal)[None].to(self.device)}
+            goal_pixels = self._pixels(goal)
+            if self.features.goal_difference:
+                from foam.data.dataset import goal_difference
+
+                if first_frame is None:
+                    raise ValueError("this policy takes its goal as a difference from the first "
+                                     "head frame: pass first_frame")
+                goal_pixels = goal_difference(goal_pixels, self._pixels(first_frame))
+            goal_batch = {**inputs, "goal_image": goal_pixels[None].to(self.device)}
             with self.torch.inference_mode(), self._autocast():
                 inputs["goal_tokens"] = self.policy.encode_goal(goal_batch)
         return inputs
@@ -209,7 +220,7 @@ class Roller:
         if self.uses_goal and goal is None:
             raise ValueError(f"goal provider {self.goal.name!r} gave no goal image for a "
                              "goal-conditioned policy")
-        inputs = self.episode_inputs(instruction, goal)
+        inputs = self.episode_inputs(instruction, goal, observation["images"].get(GOAL_CAMERA))
         disturbance = None
         if settings.disturbance is not None:
             rng = np.random.default_rng([job.seed, DISTURBANCE_STREAM])

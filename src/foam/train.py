@@ -289,7 +289,7 @@ class _Run:
                            instruction_embeddings=self.instruction_table, cameras=features.cameras,
                            task_names=info.tasks, cache_dir=default_cache_dir(files),
                            crop=features.crop, start_tolerance=self.policy_config.start_tolerance,
-                           goal_source=goals)
+                           goal_source=goals, goal_difference=features.goal_difference)
             self.train_set = EpisodeDataset(train_files, **options)
             self.val_set = EpisodeDataset(val_files, **options) if val_files else None
 

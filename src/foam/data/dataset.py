@@ -5,6 +5,7 @@ A sample (after default collate each value gains a leading batch dimension)::
     images                 (n_cam, 3, h, w) float32 in [0, 1]   frames at step t
     qpos                   (14,) float32, raw (the policy normalizes with the saved stats)
     goal_image             (3, h, w) float32 in [0, 1]           the episode's last head frame
+                           (with ``goal_difference``: its difference from the first one)
     instruction_embedding  (384,) float32
     action                 (k, 14) float32, raw: steps t..t+k-1, past the episode end the last
                            action repeated
@@ -118,6 +119,14 @@ def camera_view(frames: np.ndarray, camera: str, size: tuple[int, int], crop: Cr
     """What the policy sees of ``camera``'s frames: cropped (head camera and goal image only,
     see ``CROPPED_CAMERA``) and resized. Training's cache and evaluation both call this."""
     return resize_frames(frames, size, crop if camera == CROPPED_CAMERA else None)
+
+
+def goal_difference(goal: torch.Tensor, first_frame: torch.Tensor) -> torch.Tensor:
+    """The goal as what changed since the episode's first head frame: ``(goal - first) / 2 +
+    1/2``, both (..., 3, h, w) float in [0, 1] as the policy sees them (cropped, resized), so
+    the result stays in [0, 1] with unchanged pixels at 1/2. Training's samples and the
+    evaluator's goal both go through here."""
+    return (goal - first_frame).mul_(0.5).add_(0.5)
 
 
 def resize_frames(frames: np.ndarray, size: tuple[int, int], crop: Crop | None = None) -> np.ndarray:
@@ -274,6 +283,7 @@ class EpisodeDataset(Dataset):
         crop: Crop | None = None,
         start_tolerance: float = 0.0,
         goal_source: GoalSource | None = None,
+        goal_difference: bool = False,
     ) -> None:
         if chunk_size < 1:
             raise ValueError(f"chunk_size is {chunk_size}, expected >= 1")
@@ -289,6 +299,10 @@ class EpisodeDataset(Dataset):
         absent = [camera for camera in self.cameras if camera not in self.episodes[0].cameras]
         if absent:
             raise ValueError(f"cameras {absent} are not recorded; the episodes have {list(self.episodes[0].cameras)}")
+        if goal_difference and GOAL_CAMERA not in self.cameras:
+            raise ValueError(f"goal_difference needs the first {GOAL_CAMERA!r} frame: add {GOAL_CAMERA!r} to "
+                             f"cameras (have {list(self.cameras)})")
+        self.goal_difference = goal_difference
         recorded_tasks = {episode.task for episode in self.episodes}
         self.task_names = tuple(task_names) if task_names is not None else tuple(sorted(recorded_tasks))
         unknown = sorted({e.task for e in self.episodes} - set(self.task_names))
@@ -333,10 +347,14 @@ class EpisodeDataset(Dataset):
         action = np.empty((self.chunk_size, self._actions.shape[1]), np.float32)
         action[:n_valid] = self._actions[first : first + n_valid]
         action[n_valid:] = self._actions[start + length - 1]
+        goal = _to_float_image(self._cache.goals[episode])
+        if self.goal_difference:
+            first_frame = self._cache.frames[start, self.cameras.index(GOAL_CAMERA)]
+            goal = goal_difference(goal, _to_float_image(first_frame))
         return {
             "images": _to_float_image(self._cache.frames[index]),
             "qpos": torch.from_numpy(self._qpos[index].copy()),
-            "goal_image": _to_float_image(self._cache.goals[episode]),
+            "goal_image": goal,
             "instruction_embedding": torch.from_numpy(self._embeddings[episode].copy()),
             "action": torch.from_numpy(action),
             "action_pad": torch.arange(self.chunk_size) >= n_valid,

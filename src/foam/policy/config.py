@@ -54,6 +54,11 @@ class PolicyFeatures:
         crop: None, or the region ``(top, left, height, width)``, as fractions of the frame, cut
             from every head frame and from the goal image before resizing to ``image_size``
             (wrist frames stay whole). The same fractions apply at any render size.
+        goal_difference: feed a goal-conditioned policy its goal as the difference from the
+            episode's first head frame, ``(goal - first) / 2 + 1/2`` per pixel: what the task
+            changes stands out and everything it leaves alone is flat gray, so the goal names its
+            target by where the scene changed rather than by how it looks. Needs the head
+            camera (the first frame comes from it); policies without a goal ignore it.
     """
 
     cameras: tuple[str, ...] = ("head",)
@@ -62,6 +67,7 @@ class PolicyFeatures:
     action_dim: int = 14
     chunk_size: int = 450
     crop: tuple[float, float, float, float] | None = None
+    goal_difference: bool = False
 
     def __post_init__(self):
         # JSON gives lists; the dataclass is frozen, so normalise through object.__setattr__.
@@ -80,6 +86,11 @@ class PolicyFeatures:
         named = all(isinstance(c, str) and c for c in self.cameras)
         if not self.cameras or len(set(self.cameras)) != len(self.cameras) or not named:
             _fail("cameras", self.cameras, "need one or more distinct non-empty names")
+        if not isinstance(self.goal_difference, bool):
+            _fail("goal_difference", self.goal_difference, "need true or false")
+        if self.goal_difference and "head" not in self.cameras:
+            _fail("goal_difference", self.goal_difference,
+                  "the goal's reference is the first head frame: add 'head' to cameras")
         sizes_ok = all(isinstance(s, int) and s >= 32 for s in self.image_size)
         if len(self.image_size) != 2 or not sizes_ok:
             _fail("image_size", self.image_size, "need (H, W), integers >= 32")

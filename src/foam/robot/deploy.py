@@ -337,7 +337,7 @@ def deploy(checkpoint: str | Path, robot: str | Robot, *, instruction: str, conf
         if config.home_first:
             robot.home()
         goal_frame = _goal_frame(runner, robot, instruction, goal_image, goal, seed)
-        inputs = runner.episode_inputs(instruction, goal_frame)
+        inputs = runner.episode_inputs(instruction, goal_frame, robot.observe().images["head"])
         runner.aggregator.reset()
         aggregator = runner.aggregator
 
