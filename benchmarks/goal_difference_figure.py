@@ -11,7 +11,6 @@ task takes shows as the table's colour minus the block's.
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +20,7 @@ from PIL import Image, ImageDraw
 from foam.cli import parse_size
 from foam.data.dataset import camera_view, goal_difference
 
-from scenario_grid import first_and_last_frames
+from scenario_grid import first_and_last_frames, save_png
 
 TASKS = ("pick_left_blue_block", "pick_left_black_block", "pick_right_purple_block")
 CROP = (0.1666667, 0.125, 0.5, 0.75)
@@ -63,12 +62,7 @@ def main() -> None:
             tile = Image.fromarray(view).resize((tile_w, tile_h), Image.NEAREST)
             figure.paste(tile, (PAD + column * (tile_w + PAD), y + LABEL_HEIGHT))
         print(f"{task}: done", flush=True)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")
-    figure.save(tmp, format="PNG")
-    os.replace(tmp, out)
-    print(f"wrote {out}")
+    save_png(figure, Path(args.out))
 
 
 if __name__ == "__main__":

@@ -39,6 +39,15 @@ def first_and_last_frames(task: str, seed: int, size: tuple[int, int]) -> tuple[
     return first, last[0], episode.success
 
 
+def save_png(image: Image.Image, out: Path) -> None:
+    """Write ``image`` to ``out`` whole or not at all (temp file, then rename)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp")
+    image.save(tmp, format="PNG")
+    os.replace(tmp, out)
+    print(f"wrote {out}")
+
+
 def grid(tiles: list[tuple[str, np.ndarray]], title: str, scale: int) -> Image.Image:
     h, w = tiles[0][1].shape[:2]
     tile_w, tile_h = w * scale, h * scale + LABEL_HEIGHT
@@ -74,12 +83,7 @@ def main() -> None:
     figure = Image.new("RGB", (top.width, top.height + bottom.height + 8), "white")
     figure.paste(top, (0, 0))
     figure.paste(bottom, (0, top.height + 8))
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")
-    figure.save(tmp, format="PNG")
-    os.replace(tmp, out)
-    print(f"wrote {out}")
+    save_png(figure, Path(args.out))
 
 
 if __name__ == "__main__":
