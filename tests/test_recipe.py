@@ -213,6 +213,29 @@ def test_cpu_precise_is_the_cpu_preset_with_the_recipe_settings(policy_name):
     assert PolicyConfig.preset(policy_name, "paper").query_every == 1
 
 
+@pytest.mark.parametrize("policy_name", POLICIES)
+def test_cpu_goal_is_cpu_precise_with_the_measured_goal_flags(policy_name):
+    precise = PolicyConfig.preset(policy_name, "cpu_precise")
+    goal = PolicyConfig.preset(policy_name, "cpu_goal")
+    if not precise.goal_image:  # MT-ACT, BAKU: nothing to difference, their instruction kept
+        assert goal == precise
+        return
+    # Exactly what `--preset cpu_precise --set features.goal_difference=true
+    # --set instruction_dropout=0.5` built for the rows docs/cpu_recipe.md reports.
+    from types import SimpleNamespace
+
+    from foam.cli import parse_overrides
+    from foam.train_config import TrainConfig
+
+    data = SimpleNamespace(state_dim=14, action_dim=14)
+    flags = parse_overrides(["features.goal_difference=true", "instruction_dropout=0.5"])
+    measured = TrainConfig(policy=policy_name, data="d", out="o", preset="cpu_precise",
+                           policy_overrides=flags).policy_config(data)
+    assert TrainConfig(policy=policy_name, data="d", out="o", preset="cpu_goal").policy_config(data) == measured
+    assert goal.features.goal_difference and goal.instruction_dropout == 0.5
+    assert PolicyConfig.from_json(goal.to_json()) == goal
+
+
 def test_query_every_must_fit_the_chunk():
     config = _tiny_config("foam")
     with pytest.raises(ValueError, match="query_every"):

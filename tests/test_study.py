@@ -3,6 +3,7 @@ rerun gives the same report, the exact McNemar test, study-file errors, --keep-l
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -369,6 +370,12 @@ def test_committed_studies_load_with_the_documented_scale():
     assert paper.data.size == (480, 640) and paper.data.episodes == 50 and paper.eval.trials == 50
     assert paper.train.preset == "paper" and all(p.preset == "paper" for p in paper.policies)
     # The budget check is cpu.toml with twice the steps: same data, recipe and evaluation.
+    # cpu_goal.toml is cpu.toml at the final recipe's preset, nothing else changed.
+    goal = load_study(REPO / "studies" / "cpu_goal.toml")
+    assert goal.train.preset == "cpu_goal" and goal.names == cpu.names
+    assert goal.data == cpu.data and goal.eval == cpu.eval
+    assert dataclasses.replace(goal.train, preset=cpu.train.preset) == cpu.train
+    assert [(p.preset, p.overrides) for p in goal.policies] == [("cpu_goal", p.overrides) for p in cpu.policies]
     budget = load_study(REPO / "studies" / "cpu_budget.toml")
     assert budget.names == ["foam", "mt_act", "baku", "gimg_act", "foam_no_fa"]
     assert budget.train.steps == 2 * cpu.train.steps

@@ -10,6 +10,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from foam.policy.config import PRESETS
+
 
 class UsageError(Exception):
     """Bad input from the user: printed as one line, exit status 2."""
@@ -342,7 +344,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("policy-info", help="build a policy without data and print its parameter counts")
     p.add_argument("policy", help="foam, foam_no_fa, gimg_act, mt_act or baku")
-    p.add_argument("--preset", default="paper", choices=["paper", "cpu", "cpu_precise"])
+    p.add_argument("--preset", default="paper", choices=PRESETS)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_policy_info)
 
@@ -350,7 +352,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", required=True, help="foam, foam_no_fa, gimg_act, mt_act or baku")
     p.add_argument("--data", required=True, help="folder of .hdf5 episodes")
     p.add_argument("--out", required=True, help="run folder (checkpoints, logs)")
-    p.add_argument("--preset", default="paper", choices=["paper", "cpu", "cpu_precise"])
+    p.add_argument("--preset", default="paper", choices=PRESETS)
     p.add_argument("--steps", type=int, default=10_000, help="total optimizer steps, counting before a resume")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--grad-accum", type=int, default=1, help="micro-batches per optimizer step")

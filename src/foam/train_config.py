@@ -56,7 +56,7 @@ class TrainConfig:
         policy: "foam", "foam_no_fa", "gimg_act", "mt_act" or "baku".
         data: folder of ``.hdf5`` episodes (``foam record``).
         out: the run's output folder (layout in the module docstring).
-        preset: "paper", "cpu" or "cpu_precise" (``PolicyConfig.preset``).
+        preset: one of ``PolicyConfig``'s presets: "paper", "cpu", "cpu_precise", "cpu_goal".
         steps: total optimizer steps of the run, counting those before a resume.
         batch_size: samples per process per micro-batch; an optimizer step sees
             ``batch_size * processes * gradient_accumulation_steps`` samples.

@@ -14,7 +14,7 @@ from collections.abc import Mapping
 from typing import Any
 
 POLICIES = ("foam", "foam_no_fa", "gimg_act", "mt_act", "baku")
-PRESETS = ("paper", "cpu", "cpu_precise")
+PRESETS = ("paper", "cpu", "cpu_precise", "cpu_goal")
 LANGUAGE_EMBEDDING_DIM = 384  # all-MiniLM-L6-v2
 
 _CHOICES = {
@@ -356,9 +356,11 @@ class PolicyConfig:
 
     @classmethod
     def preset(cls, policy: str, preset: str = "paper") -> PolicyConfig:
-        """The named policy at the "paper" (reference), "cpu" (2-core budget) or
+        """The named policy at the "paper" (reference), "cpu" (2-core budget),
         "cpu_precise" (the cpu preset plus docs/cpu_recipe.md's training and evaluation
-        settings for the precise block tasks) preset.
+        settings for the precise block tasks) or "cpu_goal" (cpu_precise plus, for the
+        goal-image policies, the goal as a difference from the first frame and instruction
+        dropout: docs/cpu_recipe.md's final recipe) preset.
 
         Change cameras or image size to the data's with ``dataclasses.replace``.
         """
@@ -367,12 +369,18 @@ class PolicyConfig:
         if preset not in PRESETS:
             raise ValueError(f"unknown preset {preset!r}; known presets: {', '.join(PRESETS)}")
         config = cls(policy=policy, **_PAPER_DIFFERENCES[policy])
-        if preset in ("cpu", "cpu_precise"):
+        if preset in ("cpu", "cpu_precise", "cpu_goal"):
             config = dataclasses.replace(config, **_CPU_DIFFERENCES[config.trunk])
-        if preset == "cpu_precise":
+        if preset in ("cpu_precise", "cpu_goal"):
             # BAKU's 10-step chunks cap its period at 10.
             query_every = min(_CPU_PRECISE_DIFFERENCES["query_every"], config.features.chunk_size)
             config = dataclasses.replace(config, **{**_CPU_PRECISE_DIFFERENCES, "query_every": query_every})
+        if preset == "cpu_goal" and config.goal_image:
+            config = dataclasses.replace(
+                config,
+                features=dataclasses.replace(config.features, goal_difference=True),
+                instruction_dropout=_CPU_GOAL_INSTRUCTION_DROPOUT,
+            )
         return config
 
 
@@ -452,3 +460,9 @@ _CPU_PRECISE_DIFFERENCES: dict[str, Any] = {
     "start_tolerance": 0.02,
     "query_every": 25,
 }
+
+# cpu_goal: docs/cpu_recipe.md's final recipe. Only a policy with a goal image changes: without
+# one there is no goal to difference, and dropping MT-ACT's or BAKU's only task signal would
+# leave half their samples unconditioned. On Gimg-ACT, which has no instruction, the dropout
+# is a no-op kept so its config is the one measured.
+_CPU_GOAL_INSTRUCTION_DROPOUT = 0.5
