@@ -464,6 +464,5 @@ _CPU_PRECISE_DIFFERENCES: dict[str, Any] = {
 # cpu_goal: docs/cpu_recipe.md's final recipe. Only a policy with a goal image changes: without
 # one there is no goal to difference, and dropping MT-ACT's or BAKU's only task signal leaves
 # half their samples unconditioned (MT-ACT: 83.8% -> 29.4% seen, row mtact_gd_dropout). On
-# Gimg-ACT, which has no instruction, the dropout
-# is a no-op kept so its config is the one measured.
+# Gimg-ACT, which has no instruction, the dropout is a no-op kept so its config is the one measured.
 _CPU_GOAL_INSTRUCTION_DROPOUT = 0.5
