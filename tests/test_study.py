@@ -376,6 +376,10 @@ def test_committed_studies_load_with_the_documented_scale():
     assert goal.data == cpu.data and goal.eval == cpu.eval
     assert dataclasses.replace(goal.train, preset=cpu.train.preset) == cpu.train
     assert [(p.preset, p.overrides) for p in goal.policies] == [("cpu_goal", p.overrides) for p in cpu.policies]
+    # Its second training seed changes the training seed and nothing else: rollouts pair with it.
+    seed1 = load_study(REPO / "studies" / "cpu_goal_seed1.toml")
+    assert seed1.train.seed == 1 and dataclasses.replace(seed1.train, seed=goal.train.seed) == goal.train
+    assert (seed1.data, seed1.eval, seed1.policies) == (goal.data, goal.eval, goal.policies)
     budget = load_study(REPO / "studies" / "cpu_budget.toml")
     assert budget.names == ["foam", "mt_act", "baku", "gimg_act", "foam_no_fa"]
     assert budget.train.steps == 2 * cpu.train.steps
