@@ -258,6 +258,13 @@ def cmd_study_report(args: argparse.Namespace) -> None:
     print(json.dumps(report.report) if args.json else report.summary())
 
 
+def cmd_study_pool(args: argparse.Namespace) -> None:
+    from foam.study.seeds import write_pooled_report
+
+    report = write_pooled_report(args.dirs, args.out)
+    print(json.dumps(report.report) if args.json else report.summary())
+
+
 def cmd_demo(args: argparse.Namespace) -> None:
     from foam.demo import run_demo
 
@@ -450,6 +457,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", help="a study folder (study.toml and results/<policy>/results.json)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_study_report)
+    p = study.add_parser("pool", help="pool runs of one study that differ in [train] seed: medians over the "
+                                      "runs and the claims tested over every run's pairs")
+    p.add_argument("dirs", nargs="+", help="two or more study folders (study.toml and results/)")
+    p.add_argument("--out", required=True, help="a new folder for the pooled report.md/json/png")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_study_pool)
 
     from foam.cli_imagine import add_imagine_parser
 

@@ -1,0 +1,91 @@
+"""`foam study pool`: several training runs of one study, pooled per policy and per claim."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from foam.cli import main
+from foam.errors import InputFileError
+from foam.report import build_results
+from foam.study.paired import mcnemar_exact
+from foam.study.seeds import pool_report, write_pooled_report
+
+SMOKE = Path(__file__).resolve().parents[1] / "studies" / "smoke.toml"
+CATEGORIES = {"pick_red_block": "block", "pick_purple_block": "unseen"}
+
+
+def _run(folder: Path, seed: int, successes: dict[str, dict[str, int]], steps: int = 4) -> Path:
+    """A study folder trained with ``seed``: successes[policy][task] of 10 trials succeed (the first ones)."""
+    folder.mkdir()
+    text = SMOKE.read_text().replace("steps = 4\n", f"steps = {steps}\nseed = {seed}\n", 1)
+    (folder / "study.toml").write_text(text)
+    for policy, tasks in successes.items():
+        episodes = [{"task": task, "seed": i, "success": i < count} for task, count in tasks.items() for i in range(10)]
+        results = build_results(episodes, CATEGORIES, {"step": steps})
+        (folder / "results" / policy).mkdir(parents=True)
+        (folder / "results" / policy / "results.json").write_text(json.dumps(results))
+    return folder
+
+
+@pytest.fixture
+def runs(tmp_path):
+    return [
+        _run(tmp_path / "seed0", 0, {"foam": {"pick_red_block": 10, "pick_purple_block": 2},
+                                     "mt_act": {"pick_red_block": 5, "pick_purple_block": 2}}),
+        _run(tmp_path / "seed1", 1, {"foam": {"pick_red_block": 6, "pick_purple_block": 0},
+                                     "mt_act": {"pick_red_block": 5, "pick_purple_block": 3}}),
+        _run(tmp_path / "seed2", 2, {"foam": {"pick_red_block": 4, "pick_purple_block": 1}}),  # mt_act not run
+    ]
+
+
+def test_medians_over_runs_and_claims_pooled_over_every_runs_pairs(runs, tmp_path):
+    report = pool_report(runs)
+    assert report["seeds"] == [0, 1, 2]
+    foam, mt_act = report["policies"]["foam"], report["policies"]["mt_act"]
+    assert foam["runs"] == [0, 1, 2] and mt_act["runs"] == [0, 1]
+    block = foam["columns"]["block"]
+    assert block["runs"] == {"0": 1.0, "1": 0.6, "2": 0.4}
+    assert (block["median"], block["min"], block["max"]) == (0.6, 0.4, 1.0)
+    assert mt_act["columns"]["unseen"]["median"] == pytest.approx(0.25)
+
+    claim = next(c for c in report["claims"] if (c["second"], c["group"]) == ("mt_act", "seen"))
+    # Seed 0: 5-0, seed 1: 1-0; neither alone is significant, the six together are; seed 2 has no mt_act.
+    assert [(r["seed"], r["reference_only"], r["baseline_only"]) for r in claim["per_run"]] == [(0, 5, 0), (1, 1, 0)]
+    assert [r["verdict"] for r in claim["per_run"]] == ["cannot be told apart at this scale"] * 2
+    pooled = claim["pooled"]
+    assert (pooled["runs"], pooled["pairs"], pooled["reference_only"], pooled["baseline_only"]) == (2, 20, 6, 0)
+    assert pooled["p_value"] == mcnemar_exact(6, 0) < 0.05 and claim["verdict"] == "holds"
+    unseen = next(c for c in report["claims"] if (c["first"], c["second"], c["group"]) == ("foam", "mt_act", "unseen"))
+    assert (unseen["pooled"]["reference_only"], unseen["pooled"]["baseline_only"]) == (0, 3)
+    baku = next(c for c in report["claims"] if c["second"] == "baku")
+    assert baku["pooled"] is None and baku["verdict"] == "not measured" and baku["per_run"] == []
+
+    written = write_pooled_report(runs, tmp_path / "pooled")
+    assert json.loads(written.json.read_text()) == report
+    markdown = written.markdown.read_text()
+    assert "| foam | 3 | 60.0% [40.0%–100.0%] |" in markdown
+    assert "| mt_act | 1 | 50.0% | 50.0% | 30.0% |" in markdown  # mt_act's seed-1 run
+    assert "| foam vs mt_act | seen | 2 | 30.0% | 6–0 |" in markdown
+    assert "seed 0: 50.0%, 5–0, p = 0.0625; seed 1: 10.0%, 1–0, p = 1 |" in markdown
+    assert written.plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_pooling_refuses_runs_that_differ_in_more_than_the_seed(runs, tmp_path, capsys):
+    other = _run(tmp_path / "longer", 3, {"foam": {"pick_red_block": 1}}, steps=8)
+    with pytest.raises(InputFileError, match=r"train.steps = 8 where the first has 4"):
+        pool_report([runs[0], other])
+    twin = _run(tmp_path / "twin", 1, {"foam": {"pick_red_block": 1}})
+    with pytest.raises(InputFileError, match="trains with seed 1, as .*seed1/study.toml does"):
+        pool_report([runs[0], runs[1], twin])
+    with pytest.raises(ValueError, match="at least two"):
+        pool_report(runs[:1])
+    # Into a study folder it would overwrite that run's own report: refused, nothing written.
+    before = sorted(p.name for p in runs[0].iterdir())
+    assert main(["study", "pool", str(runs[0]), str(runs[1]), "--out", str(runs[0])]) == 2
+    assert "is a study folder" in capsys.readouterr().err and sorted(p.name for p in runs[0].iterdir()) == before
+    assert main(["study", "pool", str(runs[0]), str(other), "--out", str(tmp_path / "x")]) == 2
+    error = capsys.readouterr().err.strip()
+    assert len(error.splitlines()) == 1 and "differ in [train] seed" in error and not (tmp_path / "x").exists()
