@@ -29,8 +29,8 @@ from foam.errors import InputFileError
 from foam.report import SEEN_CATEGORIES, _atomic_write, _plain
 from foam.study.config import RUN_CONTROL, Study
 from foam.study.paired import TEST_NAME, pooled
-from foam.study.report import ALPHA, CLAIMS, REPORT_JSON, REPORT_MD, REPORT_PNG, STUDY_FILE, _comparison, _p, \
-    _pct, _verdict, load_results
+from foam.study.report import _GROUPS, ALPHA, CLAIMS, REPORT_JSON, REPORT_MD, REPORT_PNG, STUDY_FILE, _comparison, \
+    _p, _pct, _verdict, load_results
 
 __all__ = ["PooledReport", "pool_report", "write_pooled_report"]
 
@@ -133,7 +133,7 @@ def pool_report(dirs: Sequence[str | Path]) -> dict[str, Any]:
             if entry is None:
                 continue
             task_entries += [t for t in comparison["tasks"].values()
-                             if t["category"] in (("unseen",) if group == "unseen" else SEEN_CATEGORIES)]
+                             if t["category"] in _GROUPS[group]]
             per_run.append({"seed": seed, **{k: entry[k] for k in ("pairs", "difference", "reference_only",
                                                                    "baseline_only", "p_value")},
                             "verdict": _verdict(entry)})
