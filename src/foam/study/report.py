@@ -12,7 +12,7 @@ the results, so an interrupted and resumed study gives the same report as an uni
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -318,9 +318,6 @@ def plot_policies(report: Mapping[str, Any], path: Path) -> Path | None:
     evaluated = {name: e for name, e in report["policies"].items() if e["evaluated"]}
     if not evaluated:
         return None
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     columns = []
     for category in SEEN_CATEGORIES:
         if any(category in e["categories"] for e in evaluated.values()):
@@ -331,9 +328,7 @@ def plot_policies(report: Mapping[str, Any], path: Path) -> Path | None:
         columns.append(("unseen", lambda e: e["categories"].get("unseen")))
 
     width = 0.8 / len(evaluated)
-    figure = Figure(figsize=(1.6 * len(columns) + 2.5, 3.8), layout="constrained")
-    FigureCanvasAgg(figure)
-    axes = figure.subplots()
+    figure, axes = bar_axes(len(columns))
     for index, (name, entry) in enumerate(evaluated.items()):
         xs, rates, low, high = [], [], [], []
         for column, (_, pick) in enumerate(columns):
@@ -346,26 +341,47 @@ def plot_policies(report: Mapping[str, Any], path: Path) -> Path | None:
             low.append(rate - 100 * summary["ci95"][0])
             high.append(100 * summary["ci95"][1] - rate)
         axes.bar(xs, rates, width * 0.95, yerr=[low, high], capsize=2, label=name)
-    axes.set_xticks(range(len(columns)), [label for label, _ in columns])
+    return save_bars(figure, axes, [label for label, _ in columns],
+                     f"{report['study']['name']}: success per category, 95% Wilson CI", len(evaluated), path)
+
+
+def bar_axes(columns: int) -> tuple[Any, Any]:
+    """A figure and axes for grouped success bars, ``columns`` groups wide."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(1.6 * columns + 2.5, 3.8), layout="constrained")
+    FigureCanvasAgg(figure)
+    return figure, figure.subplots()
+
+
+def save_bars(figure: Any, axes: Any, labels: list[str], title: str, series: int, path: Path) -> Path:
+    """Label the grouped bars of :func:`bar_axes` and write them as a PNG atomically."""
+    axes.set_xticks(range(len(labels)), labels)
     axes.set_ylim(0, 105)
     axes.set_ylabel("success rate (%)")
-    axes.set_title(f"{report['study']['name']}: success per category, 95% Wilson CI")
+    axes.set_title(title)
     # Below the axes: inside, it would cover the whiskers of rates near 100%.
-    axes.legend(fontsize=8, ncols=min(len(evaluated), 5), loc="upper center", bbox_to_anchor=(0.5, -0.1))
+    axes.legend(fontsize=8, ncols=min(series, 5), loc="upper center", bbox_to_anchor=(0.5, -0.1))
     _atomic_write(path, lambda tmp: figure.savefig(tmp, format="png", dpi=120))
     return path
+
+
+def write_report_files(out: Path, report: Mapping[str, Any], markdown: str,
+                       plot: Callable[[Mapping[str, Any], Path], Path | None]) -> tuple[Path, Path, Path | None]:
+    """Write ``report`` as out/report.json, ``markdown`` as report.md and ``plot``'s report.png, atomically."""
+    text = json.dumps(report, indent=2, allow_nan=False) + "\n"
+    json_path, md_path = out / REPORT_JSON, out / REPORT_MD
+    _atomic_write(json_path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
+    _atomic_write(md_path, lambda tmp: tmp.write_text(markdown, encoding="utf-8"))
+    png = plot(report, out / REPORT_PNG)
+    if png is None:
+        (out / REPORT_PNG).unlink(missing_ok=True)  # a stale plot must not outlive its data
+    return json_path, md_path, png
 
 
 def write_report(out: str | Path, study: Study, timings: Mapping[str, Any] | None = None) -> Report:
     """Build the report of ``out`` and write report.json, report.md and report.png atomically."""
     out = Path(out)
     report = build_report(out, study, timings)
-    text = json.dumps(report, indent=2, allow_nan=False) + "\n"
-    json_path, md_path = out / REPORT_JSON, out / REPORT_MD
-    markdown = report_markdown(report)
-    _atomic_write(json_path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
-    _atomic_write(md_path, lambda tmp: tmp.write_text(markdown, encoding="utf-8"))
-    plot = plot_policies(report, out / REPORT_PNG)
-    if plot is None:
-        (out / REPORT_PNG).unlink(missing_ok=True)  # a stale plot must not outlive its data
-    return Report(report, json_path, md_path, plot)
+    return Report(report, *write_report_files(out, report, report_markdown(report), plot_policies))

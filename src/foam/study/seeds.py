@@ -18,19 +18,17 @@ committed small files are enough; writes OUT/report.json, report.md and report.p
 
 from __future__ import annotations
 
-import json
 import statistics
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from foam.errors import InputFileError
-from foam.report import SEEN_CATEGORIES, _atomic_write, _plain
+from foam.report import SEEN_CATEGORIES, _plain
 from foam.study.config import RUN_CONTROL, Study
 from foam.study.paired import TEST_NAME, pooled
-from foam.study.report import _GROUPS, ALPHA, CLAIMS, REPORT_JSON, REPORT_MD, REPORT_PNG, STUDY_FILE, _comparison, \
-    _p, _pct, _verdict, load_results
+from foam.study.report import _GROUPS, ALPHA, CLAIMS, STUDY_FILE, Report, _comparison, _p, _pct, _verdict, \
+    bar_axes, load_results, save_bars, write_report_files
 
 __all__ = ["PooledReport", "pool_report", "write_pooled_report"]
 
@@ -38,14 +36,8 @@ _POOL_FIX = "pool only folders of one study that differ in [train] seed (e.g. st
 _COLUMNS = (*SEEN_CATEGORIES, "seen", "unseen")
 
 
-@dataclass
-class PooledReport:
-    """What ``write_pooled_report`` wrote."""
-
-    report: dict[str, Any]
-    json: Path
-    markdown: Path
-    plot: Path | None
+class PooledReport(Report):
+    """What ``write_pooled_report`` wrote: the pooled report object and its three files."""
 
     def summary(self) -> str:
         runs = {name: len(entry["runs"]) for name, entry in self.report["policies"].items()}
@@ -206,13 +198,8 @@ def plot_pooled(report: Mapping[str, Any], path: Path) -> Path | None:
     columns = [c for c in _COLUMNS if any(c in e["columns"] for e in policies.values())]
     if not policies or not columns:
         return None
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     width = 0.8 / len(policies)
-    figure = Figure(figsize=(1.6 * len(columns) + 2.5, 3.8), layout="constrained")
-    FigureCanvasAgg(figure)
-    axes = figure.subplots()
+    figure, axes = bar_axes(len(columns))
     for index, (name, entry) in enumerate(policies.items()):
         xs, medians = [], []
         for column_index, column in enumerate(columns):
@@ -225,13 +212,8 @@ def plot_pooled(report: Mapping[str, Any], path: Path) -> Path | None:
             runs = list(c["runs"].values())
             axes.plot([x] * len(runs), [100 * r for r in runs], "k.", markersize=4, zorder=3)
         axes.bar(xs, medians, width * 0.95, label=f"{name} ({len(entry['runs'])} runs)")
-    axes.set_xticks(range(len(columns)), [{"seen": "seen avg"}.get(c, c) for c in columns])
-    axes.set_ylim(0, 105)
-    axes.set_ylabel("success rate (%)")
-    axes.set_title(f"{report['study']['name']}: median over training runs, dots = each run")
-    axes.legend(fontsize=8, ncols=min(len(policies), 5), loc="upper center", bbox_to_anchor=(0.5, -0.1))
-    _atomic_write(path, lambda tmp: figure.savefig(tmp, format="png", dpi=120))
-    return path
+    return save_bars(figure, axes, [{"seen": "seen avg"}.get(c, c) for c in columns],
+                     f"{report['study']['name']}: median over training runs, dots = each run", len(policies), path)
 
 
 def write_pooled_report(dirs: Sequence[str | Path], out: str | Path) -> PooledReport:
@@ -242,12 +224,4 @@ def write_pooled_report(dirs: Sequence[str | Path], out: str | Path) -> PooledRe
                          "write the pooled report into a new folder")
     report = pool_report(dirs)
     out.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(report, indent=2, allow_nan=False) + "\n"
-    json_path, md_path = out / REPORT_JSON, out / REPORT_MD
-    markdown = pooled_markdown(report)
-    _atomic_write(json_path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
-    _atomic_write(md_path, lambda tmp: tmp.write_text(markdown, encoding="utf-8"))
-    plot = plot_pooled(report, out / REPORT_PNG)
-    if plot is None:
-        (out / REPORT_PNG).unlink(missing_ok=True)
-    return PooledReport(report, json_path, md_path, plot)
+    return PooledReport(report, *write_report_files(out, report, pooled_markdown(report), plot_pooled))
