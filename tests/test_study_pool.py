@@ -67,6 +67,7 @@ def test_medians_over_runs_and_claims_pooled_over_every_runs_pairs(runs, tmp_pat
     assert json.loads(written.json.read_text()) == report
     markdown = written.markdown.read_text()
     assert "| foam | 3 | 60.0% [40.0%–100.0%] |" in markdown
+    assert "| mt_act | 2 | 50.0% [50.0%–50.0%] |" in markdown
     assert "| mt_act | 1 | 50.0% | 50.0% | 30.0% |" in markdown  # mt_act's seed-1 run
     assert "| foam vs mt_act | seen | 2 | 30.0% | 6–0 |" in markdown
     assert "seed 0: 50.0%, 5–0, p = 0.0625; seed 1: 10.0%, 1–0, p = 1 |" in markdown
@@ -86,6 +87,9 @@ def test_pooling_refuses_runs_that_differ_in_more_than_the_seed(runs, tmp_path, 
     before = sorted(p.name for p in runs[0].iterdir())
     assert main(["study", "pool", str(runs[0]), str(runs[1]), "--out", str(runs[0])]) == 2
     assert "is a study folder" in capsys.readouterr().err and sorted(p.name for p in runs[0].iterdir()) == before
+    # A policy with one run shows its rate, not a range of one.
+    alone = write_pooled_report(runs[1:], tmp_path / "alone").markdown.read_text()
+    assert "| mt_act | 1 | 50.0% (one run) | 50.0% (one run) | 30.0% (one run) |" in alone
     assert main(["study", "pool", str(runs[0]), str(other), "--out", str(tmp_path / "x")]) == 2
     error = capsys.readouterr().err.strip()
     assert len(error.splitlines()) == 1 and "differ in [train] seed" in error and not (tmp_path / "x").exists()

@@ -159,7 +159,12 @@ def pooled_markdown(report: Mapping[str, Any]) -> str:
         cells = []
         for column in shown:
             c = entry["columns"].get(column)
-            cells.append("—" if c is None else f"{_pct(c['median'])} [{_pct(c['min'])}–{_pct(c['max'])}]")
+            if c is None:
+                cells.append("—")
+            elif len(c["runs"]) == 1:
+                cells.append(f"{_pct(c['median'])} (one run)")
+            else:
+                cells.append(f"{_pct(c['median'])} [{_pct(c['min'])}–{_pct(c['max'])}]")
         lines.append(f"| {name} | {len(entry['runs'])} | " + " | ".join(cells) + " |")
 
     lines += ["", "Each run:", "", "| policy | training seed | " + " | ".join(labels.get(c, c) for c in shown) + " |",
