@@ -148,16 +148,22 @@ class Study:
         Run-control settings may differ, and policies may be added or dropped; a policy both
         declare must be the same.
         """
+        return [f"{key} = {theirs!r} (now {mine!r})" for key, mine, theirs in self.changed(other)]
+
+    def changed(self, other: Study, ignore: frozenset[str] = frozenset()) -> list[tuple[str, Any, Any]]:
+        """``(key, value here, value in other)`` for each result-changing setting that differs,
+        keys as ``section.key`` or ``policies.NAME``; keys in ``ignore`` are left out."""
         mine, theirs = self.to_dict(), other.to_dict()
         found = []
         for section in ("data", "train", "eval", "select"):
             for key, value in mine[section].items():
-                if key not in RUN_CONTROL and theirs[section].get(key) != value:
-                    found.append(f"{section}.{key} = {theirs[section].get(key)!r} (now {value!r})")
+                name = f"{section}.{key}"
+                if key not in RUN_CONTROL and name not in ignore and theirs[section].get(key) != value:
+                    found.append((name, value, theirs[section].get(key)))
         old = {p["name"]: p for p in theirs["policies"]}
         for spec in mine["policies"]:
             if spec["name"] in old and old[spec["name"]] != spec:
-                found.append(f"policies.{spec['name']} = {old[spec['name']]!r} (now {spec!r})")
+                found.append((f"policies.{spec['name']}", spec, old[spec["name"]]))
         return found
 
 

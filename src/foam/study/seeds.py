@@ -25,7 +25,7 @@ from typing import Any
 
 from foam.errors import InputFileError
 from foam.report import SEEN_CATEGORIES, _plain
-from foam.study.config import RUN_CONTROL, Study
+from foam.study.config import Study
 from foam.study.paired import TEST_NAME, pooled
 from foam.study.report import _GROUPS, ALPHA, CLAIMS, STUDY_FILE, Report, _comparison, _p, _pct, _verdict, \
     bar_axes, load_results, save_bars, write_report_files
@@ -46,18 +46,6 @@ class PooledReport(Report):
         return "\n".join(lines)
 
 
-def _differences(study: Study, first: Study) -> list[str]:
-    """Settings of ``study`` that change results against ``first``, other than the training seed."""
-    mine, theirs = study.to_dict(), first.to_dict()
-    found = [f"{section}.{key} = {value!r} where the first has {theirs[section].get(key)!r}"
-             for section in ("data", "train", "eval", "select") for key, value in mine[section].items()
-             if key not in RUN_CONTROL and (section, key) != ("train", "seed") and theirs[section].get(key) != value]
-    old = {p["name"]: p for p in theirs["policies"]}
-    found += [f"policies.{p['name']}, declared otherwise in the first" for p in mine["policies"]
-              if p["name"] in old and old[p["name"]] != p]
-    return found
-
-
 def _studies(dirs: Sequence[Path]) -> list[Study]:
     from foam.study.runner import study_in
 
@@ -66,9 +54,11 @@ def _studies(dirs: Sequence[Path]) -> list[Study]:
     studies = [study_in(d) for d in dirs]
     seeds: dict[int, Path] = {}
     for folder, study in zip(dirs, studies, strict=True):
-        differences = _differences(study, studies[0])
-        if differences:
-            raise InputFileError(folder / STUDY_FILE, f"has {differences[0]} ({dirs[0] / STUDY_FILE})", _POOL_FIX)
+        changed = study.changed(studies[0], ignore=frozenset({"train.seed"}))
+        if changed:
+            key, mine, theirs = changed[0]
+            raise InputFileError(folder / STUDY_FILE, f"has {key} = {mine!r} where the first has {theirs!r} "
+                                 f"({dirs[0] / STUDY_FILE})", _POOL_FIX)
         if study.train.seed in seeds:
             raise InputFileError(folder / STUDY_FILE, f"trains with seed {study.train.seed}, as "
                                  f"{seeds[study.train.seed] / STUDY_FILE} does", "give each run its own [train] seed")
