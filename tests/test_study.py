@@ -380,6 +380,12 @@ def test_committed_studies_load_with_the_documented_scale():
     seed1 = load_study(REPO / "studies" / "cpu_goal_seed1.toml")
     assert seed1.train.seed == 1 and dataclasses.replace(seed1.train, seed=goal.train.seed) == goal.train
     assert (seed1.data, seed1.eval, seed1.policies) == (goal.data, goal.eval, goal.policies)
+    # Its budget check doubles the steps and changes nothing else, so a cpu_goal run's step-6,000
+    # checkpoint resumes into it (the trainer lets only run-control fields, steps among them, differ).
+    goal_budget = load_study(REPO / "studies" / "cpu_goal_budget.toml")
+    assert goal_budget.train.steps == 2 * goal.train.steps
+    assert dataclasses.replace(goal_budget.train, steps=goal.train.steps) == goal.train
+    assert (goal_budget.data, goal_budget.eval, goal_budget.policies) == (goal.data, goal.eval, goal.policies)
     budget = load_study(REPO / "studies" / "cpu_budget.toml")
     assert budget.names == ["foam", "mt_act", "baku", "gimg_act", "foam_no_fa"]
     assert budget.train.steps == 2 * cpu.train.steps
