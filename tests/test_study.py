@@ -140,6 +140,7 @@ def test_smoke_study_writes_the_report_with_tables_pairs_and_plot(smoke):
     timings = json.loads((smoke / "timings.json").read_text())
     assert set(timings["train"]) == set(timings["eval"]) == set(POLICIES) and timings["record"] > 0
     assert set(timings["machines"]) == {"record", *(f"{s} {p}" for s in ("train", "eval") for p in POLICIES)}
+    assert set(timings["train_step_s"]) == set(POLICIES) and all(t > 0 for t in timings["train_step_s"].values())
 
 
 def test_wall_times_name_each_machine_when_the_stages_ran_on_several():
@@ -151,6 +152,9 @@ def test_wall_times_name_each_machine_when_the_stages_ran_on_several():
     two = {**one, "train": {"foam": 120.0, "baku": 240.0}, "eval": {"foam": 30.0, "baku": 60.0},
            "machines": {**one["machines"], "train baku": "B", "eval baku": "B"}}
     assert _timings_text(two).endswith("Machines: A (record, train foam, eval foam); B (train baku, eval baku).")
+    # The median step shows a slower session on the same CPU model, which the wall times alone hide.
+    stepped = {**one, "train_step_s": {"foam": 0.334}}
+    assert _timings_text(stepped).endswith("eval foam 0.5 min. Median training step: foam 0.33 s. Machine: A.")
 
 
 def test_study_keeps_only_the_last_checkpoint_and_no_partial_files(smoke):

@@ -302,6 +302,9 @@ def _timings_text(timings: Mapping[str, Any]) -> str:
             parts.append((f"{stage} {name}", seconds))
     text = ("Summed over every run of the study (resumed runs add up): "
             + ", ".join(f"{key} {_minutes(seconds)}" for key, seconds in parts) + ".")
+    if timings.get("train_step_s"):
+        text += " Median training step: " + ", ".join(
+            f"{name} {seconds:.2f} s" for name, seconds in timings["train_step_s"].items()) + "."
     machines = timings.get("machines", {})
     if len(set(machines.values())) > 1:  # wall times from different machines do not compare
         stages: dict[str, list[str]] = {}

@@ -12,7 +12,8 @@ The study folder ``DIR``::
     DIR/results/<policy>/select/<step>/, selection.json
                                    with [select]: each kept checkpoint's validation rollouts,
                                    and which checkpoint was evaluated
-    DIR/timings.json               wall time of each stage, summed over runs; the machine
+    DIR/timings.json               wall time of each stage, summed over runs; the machine;
+                                   each policy's median training step (host load shows there)
     DIR/run.json                   what the latest run is doing (read by ``foam study status``)
     DIR/report.json, report.md, report.png
 
@@ -40,6 +41,7 @@ import json
 import os
 import platform
 import shutil
+import statistics
 import sys
 import time
 from collections.abc import Iterator, Mapping, Sequence
@@ -168,6 +170,14 @@ class _Timings:
             machine = _machine()
             self.data["machine"] = machine
             self.data.setdefault("machines", {})[stage if name is None else f"{stage} {name}"] = machine
+            _write_json(self.path, self.data)
+
+    def note_step_time(self, name: str, run_dir: Path) -> None:
+        """The median training step of ``name``'s whole log: wall times of one configuration on
+        the same CPU model still vary between sessions (host load), and the step time shows it."""
+        times = [r["step_time_s"] for r in _jsonl(run_dir / "train_log.jsonl") if "step_time_s" in r]
+        if times:
+            self.data.setdefault("train_step_s", {})[name] = statistics.median(times)
             _write_json(self.path, self.data)
 
 
@@ -303,6 +313,7 @@ def _train_stage(study: Study, name: str, out: Path, timings: _Timings, run: Stu
             policy_overrides=spec.overrides)
         with timings.stage("train", name):
             train(config, instruction_table=instruction_table)
+        timings.note_step_time(name, run_dir)
         run.done.append(f"train {name}")
     if step != budget.steps or not summary_path.is_file():
         _write_json(summary_path, training_summary(run_dir, budget.steps, budget.batch_size))
