@@ -279,6 +279,20 @@ def test_one_run_per_folder_and_status_says_it_runs(smoke):
     assert study_status(smoke)["state"] == "finished"
 
 
+def test_record_only_records_the_episodes_and_trains_nothing(tmp_path, capsys):
+    out = tmp_path / "study"
+    assert cli.main(["study", "run", str(SMOKE), "--out", str(out), "--record-only"]) == 0
+    assert len(list((out / "data").glob("*.hdf5"))) == 2
+    assert not (out / "runs").exists()
+    report = json.loads((out / "report.json").read_text())
+    assert not any(entry["evaluated"] for entry in report["policies"].values())
+    assert "record" in json.loads((out / "timings.json").read_text())
+    # Choosing policies and recording only are one or the other.
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["study", "run", str(SMOKE), "--out", str(out), "--record-only", "--policies", "foam"])
+    assert exit_info.value.code == 2 and "not allowed with argument" in capsys.readouterr().err
+
+
 def test_a_torn_last_line_of_the_partial_file_is_dropped(tmp_path):
     from foam.study.runner import _jsonl
 
@@ -401,16 +415,16 @@ def test_committed_studies_load_with_the_documented_scale():
 
 
 
-def test_object_study_is_cpu_toml_on_the_28_object_tasks():
+def test_object_study_is_cpu_goal_on_the_28_object_tasks():
     from foam.sim.registry import select_tasks
 
-    cpu, objects = (load_study(REPO / "studies" / f"{name}.toml") for name in ("cpu", "cpu_objects"))
+    cpu, objects = (load_study(REPO / "studies" / f"{name}.toml") for name in ("cpu_goal", "cpu_objects"))
     recorded, evaluated = (sorted(task.name for task in select_tasks(list(tasks)))
                            for tasks in (objects.data.tasks, objects.eval.tasks))
     assert len(recorded) == 28 and evaluated == recorded
     assert {task.category for task in select_tasks(list(objects.eval.tasks))} == {"cabinet", "dual_arm", "locker",
                                                                                  "others"}
-    # None of cpu.toml's tasks: its committed results stay what they are.
+    # None of cpu_goal.toml's tasks: its committed results stay what they are.
     assert not set(recorded) & {task.name for task in select_tasks(list(cpu.eval.tasks))}
     assert objects.names == cpu.names and objects.train == cpu.train
     assert all(objects.policy(name) == cpu.policy(name) for name in cpu.names)

@@ -241,7 +241,7 @@ def cmd_deploy(args: argparse.Namespace) -> int:
 def cmd_study_run(args: argparse.Namespace) -> None:
     from foam.study import run_study
 
-    print(run_study(args.study, args.out, policies=args.policies).summary())
+    print(run_study(args.study, args.out, policies=args.policies, record_only=args.record_only).summary())
 
 
 def cmd_study_status(args: argparse.Namespace) -> None:
@@ -446,8 +446,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = study.add_parser("run", help="run the study, or finish an interrupted one (finished stages are skipped)")
     p.add_argument("study", help="the study file, e.g. studies/cpu.toml")
     p.add_argument("--out", required=True, help="the study folder (data, runs, results, report)")
-    p.add_argument("--policies", nargs="+", default=None, metavar="NAME",
-                   help="train and evaluate only these of the study's policies (default: all)")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--policies", nargs="+", default=None, metavar="NAME",
+                       help="train and evaluate only these of the study's policies (default: all)")
+    which.add_argument("--record-only", action="store_true",
+                       help="record the episodes and stop (train and evaluate in a later run)")
     p.set_defaults(func=cmd_study_run)
     p = study.add_parser("status", help="what is done, what runs, and an ETA")
     p.add_argument("dir", help="a study folder")

@@ -485,17 +485,18 @@ def _eval_stage(study: Study, name: str, out: Path, timings: _Timings, run: Stud
 # --- entry points ---------------------------------------------------------------------------------
 
 def run_study(study_path: str | Path, out: str | Path, policies: Sequence[str] | None = None, *,
-              instruction_table: Any = None) -> StudyRun:
+              record_only: bool = False, instruction_table: Any = None) -> StudyRun:
     """Run (or finish) the study of ``study_path`` in folder ``out``; see the module docstring.
 
     ``policies`` limits training and evaluation to those names (recording and the report
-    always cover the study); ``instruction_table`` is handed to ``train`` (tests pass a
-    fixed one instead of MiniLM's embeddings).
+    always cover the study); ``record_only`` records the episodes and stops (to train later,
+    or elsewhere); ``instruction_table`` is handed to ``train`` (tests pass a fixed one
+    instead of MiniLM's embeddings).
     """
     started = time.perf_counter()
     study_path = Path(study_path)
     study = load_study(study_path)
-    names = _select(study, policies)
+    names = [] if record_only else _select(study, policies)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     run = StudyRun(out=out)
