@@ -287,6 +287,19 @@ def test_record_only_records_the_episodes_and_trains_nothing(tmp_path, capsys):
     report = json.loads((out / "report.json").read_text())
     assert not any(entry["evaluated"] for entry in report["policies"].values())
     assert "record" in json.loads((out / "timings.json").read_text())
+    # A later `--policies foam` run, as status sees it from another shell: MT-ACT is not its work.
+    from foam.study.runner import RUN_STATE_FILE, _lock
+
+    (out / RUN_STATE_FILE).write_text(json.dumps({"pid": 1, "policies": ["foam"], "stage": "train foam"}))
+    with _lock(out):
+        stages = {s["stage"]: s for s in study_status(out)["stages"]}
+    assert stages["record"]["state"] == "done" and stages["train foam"]["state"] == "running"
+    assert stages["eval foam"]["state"] == "waiting"
+    assert stages["train mt_act"]["state"] == stages["eval mt_act"]["state"] == "not in this run"
+    # Once no run holds the folder, everything left is the study's work again.
+    stopped = study_status(out)
+    assert stopped["state"] == "interrupted"
+    assert {s["stage"]: s["state"] for s in stopped["stages"]}["train mt_act"] == "waiting"
     # Choosing policies and recording only are one or the other.
     with pytest.raises(SystemExit) as exit_info:
         cli.main(["study", "run", str(SMOKE), "--out", str(out), "--record-only", "--policies", "foam"])

@@ -120,27 +120,33 @@ def study_status(out: str | Path) -> dict[str, Any]:
         step, logged, evaluated, selected = progress[spec.name]
         per_step = step_times.get(spec.name, mean(step_times))
         shown = max(step, logged) if current == f"train {spec.name}" else step
-        stages.append({"stage": f"train {spec.name}", "done": shown, "total": steps, "unit": "steps",
+        stages.append({"stage": f"train {spec.name}", "policy": spec.name, "done": shown, "total": steps, "unit": "steps",
                        "eta_s": 0.0 if step >= steps else (None if per_step is None else per_step * (steps - shown))})
         per_rollout = rollout_times.get(spec.name, mean(rollout_times))
         if select.trials:
-            stages.append({"stage": f"select {spec.name}", "done": selected, "total": select_rollouts,
+            stages.append({"stage": f"select {spec.name}", "policy": spec.name, "done": selected, "total": select_rollouts,
                            "unit": "rollouts", "eta_s": 0.0 if selected >= select_rollouts else
                            (None if per_rollout is None else per_rollout * (select_rollouts - selected))})
-        stages.append({"stage": f"eval {spec.name}", "done": evaluated, "total": rollouts, "unit": "rollouts",
+        stages.append({"stage": f"eval {spec.name}", "policy": spec.name, "done": evaluated, "total": rollouts,
+                       "unit": "rollouts",
                        "eta_s": 0.0 if evaluated >= rollouts else
                        (None if per_rollout is None else per_rollout * (rollouts - evaluated))})
     notes = {f"train {name}": "trained elsewhere: no run folder here" for name in trained_elsewhere}
     if not there and trained_elsewhere:
         notes["record"] = "recorded elsewhere: no data here"
+    # A run of `--policies foam` will not reach the other policies: they are not its ETA.
+    in_run = set(state.get("policies") or []) if running else None
     for entry in stages:
         if entry["stage"] in notes:
             entry.update(state="done", eta_s=0.0, note=notes[entry["stage"]])
+        elif entry["done"] >= entry["total"]:
+            entry["state"] = "done"
+        elif in_run is not None and "policy" in entry and entry["policy"] not in in_run:
+            entry.update(state="not in this run", eta_s=None)
         else:
-            entry["state"] = ("done" if entry["done"] >= entry["total"] else
-                              "running" if entry["stage"] == current else
+            entry["state"] = ("running" if entry["stage"] == current else
                               "interrupted" if entry["done"] else "waiting")
-    left = [s for s in stages if s["state"] != "done"]
+    left = [s for s in stages if s["state"] not in ("done", "not in this run")]
     if overall == "not started" and not left:
         overall = "results only"  # a folder of committed results (docs/results/study_*)
     known = [s["eta_s"] for s in left if s["eta_s"] is not None]
@@ -171,7 +177,7 @@ def format_status(status: Mapping[str, Any]) -> str:
     lines = [head]
     width = max(len(s["stage"]) for s in status["stages"])
     for s in status["stages"]:
-        eta = "" if s["state"] == "done" else (
+        eta = "" if s["state"] in ("done", "not in this run") else (
             ", ETA unknown" if s["eta_s"] is None else f", ~{_duration(s['eta_s'])} left")
         note = f" ({s['note']})" if s.get("note") else ""
         lines.append(f"  {s['stage']:<{width}}  {s['done']:>5}/{s['total']:<5} {s['unit']:<8}  {s['state']}{eta}{note}")
