@@ -120,12 +120,13 @@ def study_status(out: str | Path) -> dict[str, Any]:
         step, logged, evaluated, selected = progress[spec.name]
         per_step = step_times.get(spec.name, mean(step_times))
         shown = max(step, logged) if current == f"train {spec.name}" else step
-        stages.append({"stage": f"train {spec.name}", "policy": spec.name, "done": shown, "total": steps, "unit": "steps",
+        stages.append({"stage": f"train {spec.name}", "policy": spec.name, "done": shown, "total": steps,
+                       "unit": "steps",
                        "eta_s": 0.0 if step >= steps else (None if per_step is None else per_step * (steps - shown))})
         per_rollout = rollout_times.get(spec.name, mean(rollout_times))
         if select.trials:
-            stages.append({"stage": f"select {spec.name}", "policy": spec.name, "done": selected, "total": select_rollouts,
-                           "unit": "rollouts", "eta_s": 0.0 if selected >= select_rollouts else
+            stages.append({"stage": f"select {spec.name}", "policy": spec.name, "done": selected,
+                           "total": select_rollouts, "unit": "rollouts", "eta_s": 0.0 if selected >= select_rollouts else
                            (None if per_rollout is None else per_rollout * (select_rollouts - selected))})
         stages.append({"stage": f"eval {spec.name}", "policy": spec.name, "done": evaluated, "total": rollouts,
                        "unit": "rollouts",
