@@ -5,6 +5,7 @@ exits != 0 and writes nothing. Covers checkpoints (foam eval), training data and
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import os
 import pickle
@@ -301,6 +302,22 @@ def test_damaged_caches_are_rebuilt(tmp_path):
     assert np.array_equal(rebuilt.frames, frames.frames)
     frames.goals_path.write_bytes(b"")
     assert np.array_equal(load_or_build_frame_cache(files, ("head",), SIZE, cache).goals, frames.goals)
+
+
+def test_a_frame_cache_that_would_not_fit_on_the_disk_is_refused_before_writing(tmp_path, monkeypatch):
+    from foam.data import dataset
+
+    files = _write_episodes(tmp_path, 2, length=6)
+    cache = tmp_path / ".foam_cache"
+    needed = (2 * 6 + 2) * SIZE[0] * SIZE[1] * 3  # every step's frame and each episode's goal
+    usage = shutil.disk_usage(tmp_path)
+    monkeypatch.setattr(dataset.shutil, "disk_usage", lambda path: usage._replace(free=needed - 1))
+    with pytest.raises(OSError, match=r"needs 0\.0 GB in .* and 0\.0 GB are free; free disk space there") as info:
+        load_or_build_frame_cache(files, ("head",), SIZE, cache, in_memory=True)
+    assert info.value.errno == errno.ENOSPC and "\n" not in str(info.value)
+    assert not list(cache.iterdir())  # nothing half-written
+    monkeypatch.setattr(dataset.shutil, "disk_usage", lambda path: usage._replace(free=needed))
+    assert load_or_build_frame_cache(files, ("head",), SIZE, cache, in_memory=True).frames.shape[0] == 12
 
 
 def test_the_error_names_file_problem_and_fix_and_survives_pickling():

@@ -23,10 +23,12 @@ live frames with the same :func:`resize_frames` so the policy sees the same pixe
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import logging
 import os
+import shutil
 import zlib
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -226,6 +228,15 @@ def _build_frame_cache(
     # concurrent builders (one per training process) each finish with a whole file.
     frames_temp = frames_path.with_name(f".{frames_path.name}.{os.getpid()}.tmp")
     goals_temp = goals_path.with_name(f".{goals_path.name}.{os.getpid()}.tmp")
+    # The frames are written through a memory map: a disk that fills up half-way kills the
+    # process with SIGBUS, so refuse up front with a line that says how much room it takes.
+    needed = (steps * len(cameras) + len(infos)) * image_size[0] * image_size[1] * 3
+    free = shutil.disk_usage(frames_path.parent).free
+    if needed > free:
+        raise OSError(errno.ENOSPC, f"the {image_size[0]}x{image_size[1]} frame cache of {len(infos)} episodes "
+                      f"needs {needed / 1e9:.1f} GB in {frames_path.parent} and {free / 1e9:.1f} GB are free; "
+                      f"free disk space there (old {CACHE_DIRNAME} folders are safe to delete: they are "
+                      "rebuilt when needed) and run again")
     try:
         frames = np.lib.format.open_memmap(
             frames_temp, mode="w+", dtype=np.uint8, shape=(steps, len(cameras), *image_size, 3)
