@@ -27,6 +27,7 @@ import errno
 import hashlib
 import json
 import logging
+import math
 import os
 import shutil
 import zlib
@@ -230,7 +231,8 @@ def _build_frame_cache(
     goals_temp = goals_path.with_name(f".{goals_path.name}.{os.getpid()}.tmp")
     # The frames are written through a memory map: a disk that fills up half-way kills the
     # process with SIGBUS, so refuse up front with a line that says how much room it takes.
-    needed = (steps * len(cameras) + len(infos)) * image_size[0] * image_size[1] * 3
+    frames_shape, goals_shape = (steps, len(cameras), *image_size, 3), (len(infos), *image_size, 3)
+    needed = math.prod(frames_shape) + math.prod(goals_shape)
     free = shutil.disk_usage(frames_path.parent).free
     if needed > free:
         raise OSError(errno.ENOSPC, f"the {image_size[0]}x{image_size[1]} frame cache of {len(infos)} episodes "
@@ -239,9 +241,9 @@ def _build_frame_cache(
                       "rebuilt when needed) and run again")
     try:
         frames = np.lib.format.open_memmap(
-            frames_temp, mode="w+", dtype=np.uint8, shape=(steps, len(cameras), *image_size, 3)
+            frames_temp, mode="w+", dtype=np.uint8, shape=frames_shape
         )
-        goals = np.empty((len(infos), *image_size, 3), np.uint8)
+        goals = np.empty(goals_shape, np.uint8)
         start = 0
         for episode_index, info in enumerate(tqdm(infos, desc=f"resizing frames to {image_size}", disable=None)):
             for camera_index, camera in enumerate(cameras):
