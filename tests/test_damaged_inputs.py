@@ -320,6 +320,24 @@ def test_a_frame_cache_that_would_not_fit_on_the_disk_is_refused_before_writing(
     assert load_or_build_frame_cache(files, ("head",), SIZE, cache, in_memory=True).frames.shape[0] == 12
 
 
+def test_a_build_deletes_the_temps_of_killed_builders_and_keeps_those_of_live_ones(tmp_path):
+    import subprocess
+    import sys
+
+    files = _write_episodes(tmp_path, 1, length=6)
+    cache = tmp_path / ".foam_cache"
+    cache.mkdir()
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    killed = cache / f".frames-{SIZE[0]}x{SIZE[1]}-0123456789abcdef.npy.{dead.pid}.tmp"
+    live = cache / f".frames-{SIZE[0]}x{SIZE[1]}-fedcba9876543210.npy.{os.getpid()}.tmp"
+    unrelated = cache / "notes.tmp"
+    for path in (killed, live, unrelated):
+        path.write_bytes(b"x" * 64)
+    load_or_build_frame_cache(files, ("head",), SIZE, cache, in_memory=True)
+    assert not killed.exists() and live.exists() and unrelated.exists()
+
+
 def test_the_error_names_file_problem_and_fix_and_survives_pickling():
     error = InputFileError(Path("/x/model.safetensors"), "cannot be read (truncated)", "re-copy it")
     assert str(error) == "/x/model.safetensors: cannot be read (truncated); re-copy it"

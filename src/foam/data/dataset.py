@@ -225,6 +225,7 @@ def _build_frame_cache(
     infos = [read_info(path) for path in files]
     steps = sum(info.length for info in infos)
     frames_path.parent.mkdir(parents=True, exist_ok=True)
+    _remove_dead_builders_temps(frames_path.parent)
     # Temp names + rename: an interrupted build never leaves a cache that looks complete, and
     # concurrent builders (one per training process) each finish with a whole file.
     frames_temp = frames_path.with_name(f".{frames_path.name}.{os.getpid()}.tmp")
@@ -265,6 +266,28 @@ def _build_frame_cache(
     finally:
         frames_temp.unlink(missing_ok=True)
         goals_temp.unlink(missing_ok=True)
+
+
+def _remove_dead_builders_temps(cache_dir: Path) -> None:
+    """Deletes the temp files of builds whose process is gone: a build killed by a signal Python
+    does not turn into an exception (SIGTERM, SIGKILL) skips its cleanup and would leave a temp
+    as large as the cache. Temps of live processes (concurrent builders) are left alone."""
+    for temp in cache_dir.glob(".*.tmp"):
+        pid = temp.suffixes[-2].lstrip(".") if len(temp.suffixes) >= 2 else ""
+        if not pid.isdigit() or _process_alive(int(pid)):
+            continue
+        logger.info("removing %s, left by a cache build that did not finish", temp)
+        temp.unlink(missing_ok=True)
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
 
 
 def _available_memory() -> int:
