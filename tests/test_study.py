@@ -178,6 +178,14 @@ def test_status_of_a_finished_study(smoke, capsys):
     assert [s["stage"] for s in status["stages"]] == [
         "record", "train foam", "eval foam", "train mt_act", "eval mt_act"]
     assert all(s["state"] == "done" and s["done"] == s["total"] for s in status["stages"])
+    # Disk use by part: the frame cache training built is counted apart from the data it came from.
+    cache = smoke / "data" / ".foam_cache"
+    frames = sum(f.stat().st_size for f in cache.glob("*.npy") if f.name.startswith(("frames-", "goals-")))
+    episodes = sum(f.stat().st_size for f in (smoke / "data").rglob("*.hdf5"))
+    disk = status["disk"]
+    assert frames > 0 and disk["frame_cache"] == frames and episodes <= disk["data"] < episodes + frames
+    assert disk["runs"] > 0
+    assert "every policy is trained, delete them to free the room" in format_status(status)
     assert cli.main(["study", "status", str(smoke), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["state"] == "finished"
 
@@ -199,6 +207,8 @@ def test_report_rebuilds_from_the_small_committed_files_alone(smoke, tmp_path):
     assert all(s["state"] == "done" for s in status["stages"])
     assert status["stages"][0]["note"] == "recorded elsewhere: no data here"
     assert "trained elsewhere" in format_status(status)
+    assert status["disk"]["frame_cache"] == status["disk"]["data"] == 0
+    assert "frame cache" not in format_status(status)
     # Without one policy's results the table says so instead of failing.
     shutil.rmtree(copy / "results" / "mt_act")
     report = rebuild_report(copy).report

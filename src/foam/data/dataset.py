@@ -42,6 +42,8 @@ import torch.nn.functional as F
 from torch.utils.data import Dataset, Sampler
 
 from foam.data.episode import (
+    CACHE_DIRNAME,
+    FRAME_CACHE_NAMES,
     GOAL_CAMERA,
     check_consistent,
     files_fingerprint,
@@ -52,7 +54,6 @@ from foam.data.episode import (
 
 logger = logging.getLogger(__name__)
 
-CACHE_DIRNAME = ".foam_cache"
 # Bump when resize_frames changes: the version is part of every cache key.
 RESIZE_VERSION = 1
 # Crops apply to this camera's frames and to the goal image (a frame of it); wrist views are
@@ -181,8 +182,8 @@ def load_or_build_frame_cache(
     cache_dir = Path(cache_dir)
     key = _cache_key(files, cameras, image_size, crop, goal_source)
     height, width = image_size
-    frames_path = cache_dir / f"frames-{height}x{width}-{key}.npy"
-    goals_path = cache_dir / f"goals-{height}x{width}-{key}.npy"
+    frames_path, goals_path = (cache_dir / name.format(size=f"{height}x{width}", key=key)
+                               for name in FRAME_CACHE_NAMES)
     if not (frames_path.exists() and goals_path.exists()):
         _build_frame_cache(files, cameras, image_size, frames_path, goals_path, crop, goal_source)
     try:

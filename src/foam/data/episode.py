@@ -61,6 +61,10 @@ GOAL_CAMERA = "head"
 
 EPISODE_SUFFIX = ".hdf5"
 TEMP_SUFFIX = ".tmp"
+# Beside the data: what training derives from it (stats, resized frames, imagined goals).
+CACHE_DIRNAME = ".foam_cache"
+# The resized frames and goal images training reads, in CACHE_DIRNAME (see foam.data.dataset).
+FRAME_CACHE_NAMES = ("frames-{size}-{key}.npy", "goals-{size}-{key}.npy")
 
 QPOS_KEY = "observations/qpos"
 QVEL_KEY = "observations/qvel"

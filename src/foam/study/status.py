@@ -4,10 +4,12 @@ files alone (no torch, no lock taken), so it can watch a run from another shell.
 from __future__ import annotations
 
 import json
+import shutil
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from foam.data.episode import CACHE_DIRNAME, FRAME_CACHE_NAMES
 from foam.study.report import RESULTS_DIR, RESULTS_FILE, SELECTION_FILE, TIMINGS_FILE, TRAINING_FILE
 from foam.study.runner import (
     DATA_DIR,
@@ -42,6 +44,21 @@ def _rollouts_done(folder: Path, total: int) -> tuple[int, list[float]]:
         return total, []
     lines = [line for line in _jsonl(folder / PARTIAL_FILE) if "record" in line]
     return len(lines), [line["t"] for line in lines if "t" in line]
+
+
+def _bytes_under(folder: Path) -> int:
+    return sum(f.stat().st_size for f in folder.rglob("*") if f.is_file()) if folder.is_dir() else 0
+
+
+def _disk_use(out: Path) -> dict[str, int]:
+    """Bytes the folder holds, by what holds them. The resized frames training reads are as
+    large as the data and are the part a user may delete: training rebuilds them in minutes
+    (imagined goals, also in the cache folder, cost far more to redo and are not counted)."""
+    data = out / DATA_DIR
+    frames = sum(f.stat().st_size for name in FRAME_CACHE_NAMES
+                 for f in (data / CACHE_DIRNAME).glob(name.format(size="*", key="*")))
+    return {"data": _bytes_under(data) - frames, "frame_cache": frames,
+            "runs": _bytes_under(out / RUNS_DIR), "free": shutil.disk_usage(out).free}
 
 
 def _rate_from_stamps(stamps: list[float]) -> float | None:
@@ -158,7 +175,7 @@ def study_status(out: str | Path) -> dict[str, Any]:
         "report": str(report) if report.is_file() else None,
         "eta_s": sum(known) if len(known) == len(left) else None,
         "eta_known_s": sum(known), "stages_without_estimate": [s["stage"] for s in left if s["eta_s"] is None],
-        "timings": timings,
+        "timings": timings, "disk": _disk_use(out),
     }
 
 
@@ -168,6 +185,10 @@ def _duration(seconds: float) -> str:
     if seconds < 5400:
         return f"{seconds / 60:.0f} min"
     return f"{seconds / 3600:.1f} h"
+
+
+def _gb(size: int) -> str:
+    return f"{size / 1e9:.1f} GB" if size >= 1e8 else f"{size / 1e6:.1f} MB"
 
 
 def format_status(status: Mapping[str, Any]) -> str:
@@ -183,6 +204,15 @@ def format_status(status: Mapping[str, Any]) -> str:
         note = f" ({s['note']})" if s.get("note") else ""
         lines.append(f"  {s['stage']:<{width}}  {s['done']:>5}/{s['total']:<5} {s['unit']:<8}  {s['state']}{eta}{note}")
     lines.append(f"  report: {status['report'] or 'not written yet'}")
+    disk = status["disk"]
+    line = f"  disk: data {_gb(disk['data'])}, runs {_gb(disk['runs'])}, {_gb(disk['free'])} free"
+    if disk["frame_cache"]:
+        trained = all(s["state"] == "done" for s in status["stages"] if s["stage"].startswith("train "))
+        folder = Path(status["dir"]) / DATA_DIR / CACHE_DIRNAME
+        line += (f"; training's frame cache {_gb(disk['frame_cache'])} ({folder}/frames-*.npy, goals-*.npy: "
+                 + ("every policy is trained, delete them to free the room)" if trained
+                    else "rebuilt when a policy trains; delete them once every policy is trained)"))
+    lines.append(line)
     if not status["stages_without_estimate"]:
         lines.append("ETA: done" if status["eta_s"] == 0 else f"ETA: {_duration(status['eta_s'])} for what is left")
     else:

@@ -106,7 +106,7 @@ class ImaginedGoals:
         self.key = digest.hexdigest()[:16]
 
     def folder(self, data_dir: Path) -> Path:
-        from foam.data.dataset import CACHE_DIRNAME
+        from foam.data.episode import CACHE_DIRNAME
 
         return data_dir / CACHE_DIRNAME / IMAGINED_DIRNAME / self.key
 
