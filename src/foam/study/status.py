@@ -53,7 +53,7 @@ def _bytes_under(folder: Path) -> int:
 def _disk_use(out: Path) -> dict[str, int]:
     """Bytes the folder holds, by what holds them. The resized frames training reads are as
     large as the data and are the part a user may delete: training rebuilds them in minutes
-    (imagined goals, also in the cache folder, cost far more to redo and are not counted)."""
+    (imagined goals, also in the cache folder, cost far more to redo: they count as data)."""
     data = out / DATA_DIR
     frames = sum(f.stat().st_size for name in FRAME_CACHE_NAMES
                  for f in (data / CACHE_DIRNAME).glob(name.format(size="*", key="*")))
