@@ -455,6 +455,26 @@ def test_object_study_is_cpu_goal_on_the_28_object_tasks():
     assert {k: v for k, v in vars(objects.eval).items() if k != "tasks"} == \
         {k: v for k, v in vars(cpu.eval).items() if k != "tasks"}
 
+def test_markers_and_transfer_study_is_cpu_goal_on_the_40_remaining_block_tasks():
+    from foam.sim.registry import select_tasks
+
+    cpu, objects, blocks = (load_study(REPO / "studies" / f"{name}.toml")
+                            for name in ("cpu_goal", "cpu_objects", "cpu_markers_transfer"))
+    recorded, evaluated = (sorted(task.name for task in select_tasks(list(tasks)))
+                           for tasks in (blocks.data.tasks, blocks.eval.tasks))
+    assert len(recorded) == 40 and evaluated == recorded
+    categories = [task.category for task in select_tasks(list(blocks.eval.tasks))]
+    assert (categories.count("block"), categories.count("dual_arm")) == (32, 8)
+    # None of the other studies' tasks: their committed results stay what they are.
+    for other in (cpu, objects):
+        assert not set(recorded) & {task.name for task in select_tasks(list(other.eval.tasks))}
+    assert blocks.names == cpu.names and blocks.train == cpu.train
+    assert all(blocks.policy(name) == cpu.policy(name) for name in cpu.names)
+    assert (blocks.data.episodes, blocks.data.size) == (cpu.data.episodes, cpu.data.size)
+    assert {k: v for k, v in vars(blocks.eval).items() if k != "tasks"} == \
+        {k: v for k, v in vars(cpu.eval).items() if k != "tasks"}
+
+
 # --- checkpoint selection on validation seeds ----------------------------------------------------
 
 def test_kept_steps_are_the_candidates_training_leaves():
