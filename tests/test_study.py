@@ -438,6 +438,15 @@ def test_committed_studies_load_with_the_documented_scale():
 
 
 
+def _assert_same_recipe_and_budget(study, reference):
+    """Everything but the tasks: policies, training, data size and evaluation settings."""
+    assert study.names == reference.names and study.train == reference.train
+    assert all(study.policy(name) == reference.policy(name) for name in reference.names)
+    assert (study.data.episodes, study.data.size) == (reference.data.episodes, reference.data.size)
+    assert {k: v for k, v in vars(study.eval).items() if k != "tasks"} == \
+        {k: v for k, v in vars(reference.eval).items() if k != "tasks"}
+
+
 def test_object_study_is_cpu_goal_on_the_28_object_tasks():
     from foam.sim.registry import select_tasks
 
@@ -449,11 +458,7 @@ def test_object_study_is_cpu_goal_on_the_28_object_tasks():
                                                                                  "others"}
     # None of cpu_goal.toml's tasks: its committed results stay what they are.
     assert not set(recorded) & {task.name for task in select_tasks(list(cpu.eval.tasks))}
-    assert objects.names == cpu.names and objects.train == cpu.train
-    assert all(objects.policy(name) == cpu.policy(name) for name in cpu.names)
-    assert (objects.data.episodes, objects.data.size) == (cpu.data.episodes, cpu.data.size)
-    assert {k: v for k, v in vars(objects.eval).items() if k != "tasks"} == \
-        {k: v for k, v in vars(cpu.eval).items() if k != "tasks"}
+    _assert_same_recipe_and_budget(objects, cpu)
 
 def test_markers_and_transfer_study_is_cpu_goal_on_the_40_remaining_block_tasks():
     from foam.sim.registry import select_tasks
@@ -468,11 +473,7 @@ def test_markers_and_transfer_study_is_cpu_goal_on_the_40_remaining_block_tasks(
     # None of the other studies' tasks: their committed results stay what they are.
     for other in (cpu, objects):
         assert not set(recorded) & {task.name for task in select_tasks(list(other.eval.tasks))}
-    assert blocks.names == cpu.names and blocks.train == cpu.train
-    assert all(blocks.policy(name) == cpu.policy(name) for name in cpu.names)
-    assert (blocks.data.episodes, blocks.data.size) == (cpu.data.episodes, cpu.data.size)
-    assert {k: v for k, v in vars(blocks.eval).items() if k != "tasks"} == \
-        {k: v for k, v in vars(cpu.eval).items() if k != "tasks"}
+    _assert_same_recipe_and_budget(blocks, cpu)
 
 
 # --- checkpoint selection on validation seeds ----------------------------------------------------
