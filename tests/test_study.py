@@ -18,6 +18,7 @@ import pytest
 import torch
 
 from foam import cli
+from foam.data.episode import frame_cache_files
 from foam.policy import language
 from foam.study import StudyError, format_status, load_study, rebuild_report, run_study, study_status
 from foam.study.paired import mcnemar_exact, paired_counts, pooled
@@ -188,6 +189,27 @@ def test_status_of_a_finished_study(smoke, capsys):
     assert "every policy is trained, delete them to free the room" in format_status(status)
     assert cli.main(["study", "status", str(smoke), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["state"] == "finished"
+
+
+def test_drop_cache_deletes_the_frame_cache_only_once_every_policy_is_trained(smoke, tmp_path, capsys):
+    out = tmp_path / "study"
+    shutil.copytree(smoke / "data", out / "data")  # with the frame cache training built
+    shutil.copy(smoke / "study.toml", out / "study.toml")
+    shutil.copytree(smoke / "runs" / "foam", out / "runs" / "foam", symlinks=True)
+    cache = frame_cache_files(out / "data")
+    assert cache
+
+    assert cli.main(["study", "run", str(SMOKE), "--out", str(out), "--policies", "foam", "--drop-cache"]) == 0
+    assert frame_cache_files(out / "data") == cache, "mt_act is not trained yet: it needs the cache"
+    assert "or run with --drop-cache" in format_status(study_status(out))
+    capsys.readouterr()
+
+    shutil.copytree(smoke / "runs" / "mt_act", out / "runs" / "mt_act", symlinks=True)
+    assert cli.main(["study", "run", str(SMOKE), "--out", str(out), "--policies", "mt_act", "--drop-cache"]) == 0
+    assert "[drop cache] every policy is trained" in capsys.readouterr().err
+    assert frame_cache_files(out / "data") == [] and all(not f.exists() for f in cache)
+    assert len(list((out / "data").glob("*.hdf5"))) == 2 and (out / "data" / ".foam_cache").is_dir()
+    assert study_status(out)["disk"]["frame_cache"] == 0
 
 
 def test_report_rebuilds_from_the_small_committed_files_alone(smoke, tmp_path):

@@ -241,7 +241,8 @@ def cmd_deploy(args: argparse.Namespace) -> int:
 def cmd_study_run(args: argparse.Namespace) -> None:
     from foam.study import run_study
 
-    print(run_study(args.study, args.out, policies=args.policies, record_only=args.record_only).summary())
+    print(run_study(args.study, args.out, policies=args.policies, record_only=args.record_only,
+                    drop_cache=args.drop_cache).summary())
 
 
 def cmd_study_status(args: argparse.Namespace) -> None:
@@ -451,6 +452,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="train and evaluate only these of the study's policies (default: all)")
     which.add_argument("--record-only", action="store_true",
                        help="record the episodes and stop (train and evaluate in a later run)")
+    p.add_argument("--drop-cache", action="store_true",
+                   help="once every policy is trained, delete training's frame cache (as large as the data)")
     p.set_defaults(func=cmd_study_run)
     p = study.add_parser("status", help="what is done, what runs, and an ETA")
     p.add_argument("dir", help="a study folder")

@@ -36,11 +36,10 @@ import contextlib
 import json
 import logging
 import math
-import multiprocessing
 import os
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -57,6 +56,7 @@ from foam.rollout import (
     load_instructions,
 )
 from foam.sim.disturbance import Disturbance, make_disturbance
+from foam.workers import spawn_pool
 
 logger = logging.getLogger(__name__)
 
@@ -207,9 +207,7 @@ def _run_jobs(settings: RolloutSettings, jobs: list[EpisodeJob], workers: int,
             finally:
                 roller.close()
         return records
-    context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_worker,
-                             initargs=(settings,)) as pool:
+    with spawn_pool(workers, _init_worker, (settings,)) as pool:
         futures = [pool.submit(_run_in_worker, job) for job in jobs]
         try:
             for future in as_completed(futures):
@@ -219,9 +217,6 @@ def _run_jobs(settings: RolloutSettings, jobs: list[EpisodeJob], workers: int,
         except BrokenProcessPool as error:
             raise RuntimeError("an evaluation worker died (its traceback is above); with "
                                "workers=1 the evaluation runs in this process") from error
-        except BaseException:
-            pool.shutdown(wait=False, cancel_futures=True)
-            raise
     return records
 
 

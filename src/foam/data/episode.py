@@ -93,6 +93,12 @@ class EpisodeFileError(InputFileError, EpisodeError):
         super().__init__(path, problem, fix or _episode_fix(Path(path)))
 
 
+def frame_cache_files(data_dir: str | Path) -> list[Path]:
+    """The frame cache training built beside ``data_dir``'s episodes (FRAME_CACHE_NAMES)."""
+    folder = Path(data_dir) / CACHE_DIRNAME
+    return sorted(f for name in FRAME_CACHE_NAMES for f in folder.glob(name.format(size="*", key="*")))
+
+
 def column_names(width: int) -> tuple[str, ...]:
     """Names of a state/action array's columns: the simulator's for 14, else ``dim0``.."""
     return STATE_NAMES if width == STATE_DIM else tuple(f"dim{i}" for i in range(width))

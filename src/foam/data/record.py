@@ -10,13 +10,14 @@ file that looks whole, and re-running the command skips the files already there.
 from __future__ import annotations
 
 import json
-import multiprocessing
 import os
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from foam.workers import spawn_pool
 
 SEED_STRIDE = 100_003
 MAX_EPISODES_PER_TASK = SEED_STRIDE - 1
@@ -253,20 +254,12 @@ def record(tasks: list[str], episodes: int, out: str | Path, seed: int = 0, imag
             for job in jobs:
                 account(record_one(job))
         else:
-            # Spawned, not forked: a forked child inherits the parent's EGL context and hangs.
-            with ProcessPoolExecutor(max_workers=min(workers, os.cpu_count() or 1),
-                                     mp_context=multiprocessing.get_context("spawn")) as pool:
-                futures = [pool.submit(record_one, job) for job in jobs]
-                pending = set(futures)
+            with spawn_pool(min(workers, os.cpu_count() or 1)) as pool:
+                pending = {pool.submit(record_one, job) for job in jobs}
                 while pending:
                     done, pending = wait(pending, return_when=FIRST_COMPLETED)
                     for future in done:
-                        try:
-                            account(future.result())
-                        except BaseException:
-                            for other in pending:
-                                other.cancel()
-                            raise
+                        account(future.result())
     finally:
         bar.close()
     return RecordSummary(out, written, skipped, attempts, successes, time.time() - started)

@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
-import multiprocessing
 import os
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
 from foam.sim.robot import ARM_DOF, ARMS, PER_ARM
+from foam.workers import spawn_pool
 
 ARM_JOINTS = np.array([ARMS.index(side) * PER_ARM + j for side in ARMS for j in range(ARM_DOF)])
 
@@ -111,9 +110,7 @@ def expert_report(task: str, episodes: int, seed: int = 0, workers: int = 1, env
             if progress:
                 progress(len(job[1]))
     else:
-        # Spawned, not forked: a forked child would inherit the parent's EGL context and hang.
-        with ProcessPoolExecutor(max_workers=min(workers, os.cpu_count() or 1),
-                                 mp_context=multiprocessing.get_context("spawn")) as pool:
+        with spawn_pool(min(workers, os.cpu_count() or 1)) as pool:
             for job, batch in zip(jobs, pool.map(_episodes_worker, jobs)):
                 results += batch
                 if progress:

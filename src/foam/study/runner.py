@@ -319,6 +319,19 @@ def _train_stage(study: Study, name: str, out: Path, timings: _Timings, run: Stu
         _write_json(summary_path, training_summary(run_dir, budget.steps, budget.batch_size))
 
 
+def _drop_frame_cache_once_all_trained(study: Study, out: Path) -> None:
+    if any(_trained_step(out / RUNS_DIR / name) != study.train.steps for name in study.names):
+        return
+    from foam.data.episode import frame_cache_files
+
+    files = frame_cache_files(out / DATA_DIR)
+    if files:
+        size = sum(f.stat().st_size for f in files)
+        for f in files:
+            f.unlink()
+        _say(f"[drop cache] every policy is trained: deleted training's frame cache ({size / 1e9:.1f} GB)")
+
+
 def training_summary(run_dir: Path, steps: int, batch_size: int) -> dict[str, Any]:
     """training.json: the log without its timing fields, the last terms, and how flat the end is.
 
@@ -485,12 +498,13 @@ def _eval_stage(study: Study, name: str, out: Path, timings: _Timings, run: Stud
 # --- entry points ---------------------------------------------------------------------------------
 
 def run_study(study_path: str | Path, out: str | Path, policies: Sequence[str] | None = None, *,
-              record_only: bool = False, instruction_table: Any = None) -> StudyRun:
+              record_only: bool = False, drop_cache: bool = False, instruction_table: Any = None) -> StudyRun:
     """Run (or finish) the study of ``study_path`` in folder ``out``; see the module docstring.
 
     ``policies`` limits training and evaluation to those names (recording and the report
     always cover the study); ``record_only`` records the episodes and stops (to train later,
-    or elsewhere); ``instruction_table`` is handed to ``train`` (tests pass a fixed one
+    or elsewhere); ``drop_cache`` deletes training's frame cache (as large as the data) once
+    every policy of the study is trained; ``instruction_table`` is handed to ``train`` (tests pass a fixed one
     instead of MiniLM's embeddings).
     """
     started = time.perf_counter()
@@ -513,6 +527,8 @@ def run_study(study_path: str | Path, out: str | Path, policies: Sequence[str] |
         for name in names:
             stage(f"train {name}")
             _train_stage(study, name, out, timings, run, instruction_table)
+            if drop_cache:
+                _drop_frame_cache_once_all_trained(study, out)
             chosen = None
             if study.select.trials:
                 stage(f"select {name}")

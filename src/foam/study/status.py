@@ -9,7 +9,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from foam.data.episode import CACHE_DIRNAME, FRAME_CACHE_NAMES
+from foam.data.episode import CACHE_DIRNAME, frame_cache_files
 from foam.study.report import RESULTS_DIR, RESULTS_FILE, SELECTION_FILE, TIMINGS_FILE, TRAINING_FILE
 from foam.study.runner import (
     DATA_DIR,
@@ -55,8 +55,7 @@ def _disk_use(out: Path) -> dict[str, int]:
     large as the data and are the part a user may delete: training rebuilds them in minutes
     (imagined goals, also in the cache folder, cost far more to redo: they count as data)."""
     data = out / DATA_DIR
-    frames = sum(f.stat().st_size for name in FRAME_CACHE_NAMES
-                 for f in (data / CACHE_DIRNAME).glob(name.format(size="*", key="*")))
+    frames = sum(f.stat().st_size for f in frame_cache_files(data))
     return {"data": _bytes_under(data) - frames, "frame_cache": frames,
             "runs": _bytes_under(out / RUNS_DIR), "free": shutil.disk_usage(out).free}
 
@@ -211,7 +210,8 @@ def format_status(status: Mapping[str, Any]) -> str:
         folder = Path(status["dir"]) / DATA_DIR / CACHE_DIRNAME
         line += (f"; training's frame cache {_gb(disk['frame_cache'])} ({folder}/frames-*.npy, goals-*.npy: "
                  + ("every policy is trained, delete them to free the room)" if trained
-                    else "rebuilt when a policy trains; delete them once every policy is trained)"))
+                    else "rebuilt when a policy trains; delete them once every policy is trained, "
+                         "or run with --drop-cache)"))
     lines.append(line)
     if not status["stages_without_estimate"]:
         lines.append("ETA: done" if status["eta_s"] == 0 else f"ETA: {_duration(status['eta_s'])} for what is left")
