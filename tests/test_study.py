@@ -481,6 +481,11 @@ def test_object_study_is_cpu_goal_on_the_28_object_tasks():
     # None of cpu_goal.toml's tasks: its committed results stay what they are.
     assert not set(recorded) & {task.name for task in select_tasks(list(cpu.eval.tasks))}
     _assert_same_recipe_and_budget(objects, cpu)
+    # Its budget check doubles the steps and changes nothing else (a step-6,000 run resumes into it).
+    budget = load_study(REPO / "studies" / "cpu_objects_budget.toml")
+    assert budget.train.steps == 2 * objects.train.steps
+    assert dataclasses.replace(budget.train, steps=objects.train.steps) == objects.train
+    assert (budget.data, budget.eval, budget.policies) == (objects.data, objects.eval, objects.policies)
 
 def test_markers_and_transfer_study_is_cpu_goal_on_the_40_remaining_block_tasks():
     from foam.sim.registry import select_tasks

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import os
 import secrets
 from pathlib import Path
+
+TEMP_SUFFIX = ".tmp"
 
 
 def temp_path_beside(path: Path, suffix: str = ".tmp") -> Path:
@@ -17,3 +20,15 @@ def temp_path_beside(path: Path, suffix: str = ".tmp") -> Path:
                 return temp
         except FileExistsError:
             continue
+
+
+def process_temp_path(path: Path) -> Path:
+    """Where this process writes ``path`` before renaming it into place: ``.<name>.<pid>.tmp``
+    beside it. The pid keeps concurrent writers apart and tells a cleanup whose temp it is."""
+    return path.with_name(f".{path.name}.{os.getpid()}{TEMP_SUFFIX}")
+
+
+def temp_owner(temp: Path) -> int | None:
+    """The pid in a ``process_temp_path`` name; None for any other name."""
+    _, pid, suffix = ("", "", "", *temp.name.rsplit(".", 2))[-3:]
+    return int(pid) if temp.name.startswith(".") and pid.isdigit() and f".{suffix}" == TEMP_SUFFIX else None

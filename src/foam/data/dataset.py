@@ -51,6 +51,7 @@ from foam.data.episode import (
     read_episode,
     read_info,
 )
+from foam.files import TEMP_SUFFIX, process_temp_path, temp_owner
 
 logger = logging.getLogger(__name__)
 
@@ -229,8 +230,7 @@ def _build_frame_cache(
     _remove_dead_builders_temps(frames_path.parent)
     # Temp names + rename: an interrupted build never leaves a cache that looks complete, and
     # concurrent builders (one per training process) each finish with a whole file.
-    frames_temp = frames_path.with_name(f".{frames_path.name}.{os.getpid()}.tmp")
-    goals_temp = goals_path.with_name(f".{goals_path.name}.{os.getpid()}.tmp")
+    frames_temp, goals_temp = process_temp_path(frames_path), process_temp_path(goals_path)
     # The frames are written through a memory map: a disk that fills up half-way kills the
     # process with SIGBUS, so refuse up front with a line that says how much room it takes.
     frames_shape, goals_shape = (steps, len(cameras), *image_size, 3), (len(infos), *image_size, 3)
@@ -273,9 +273,9 @@ def _remove_dead_builders_temps(cache_dir: Path) -> None:
     """Deletes the temp files of builds whose process is gone: a build killed by a signal Python
     does not turn into an exception (SIGTERM, SIGKILL) skips its cleanup and would leave a temp
     as large as the cache. Temps of live processes (concurrent builders) are left alone."""
-    for temp in cache_dir.glob(".*.tmp"):
-        pid = temp.suffixes[-2].lstrip(".") if len(temp.suffixes) >= 2 else ""
-        if not pid.isdigit() or _process_alive(int(pid)):
+    for temp in cache_dir.glob(f".*{TEMP_SUFFIX}"):
+        pid = temp_owner(temp)
+        if pid is None or _process_alive(pid):
             continue
         logger.info("removing %s, left by a cache build that did not finish", temp)
         temp.unlink(missing_ok=True)

@@ -47,6 +47,7 @@ import hdf5plugin  # noqa: F401  (registers the Zstd filter so codec="zstd" file
 import numpy as np
 
 from foam.errors import InputFileError, first_line, reading
+from foam.files import TEMP_SUFFIX, process_temp_path
 
 FORMAT_VERSION = 1
 
@@ -60,7 +61,6 @@ CATEGORIES = ("dual_arm", "block", "cabinet", "locker", "others", "unseen")
 GOAL_CAMERA = "head"
 
 EPISODE_SUFFIX = ".hdf5"
-TEMP_SUFFIX = ".tmp"
 # Beside the data: what training derives from it (stats, resized frames, imagined goals).
 CACHE_DIRNAME = ".foam_cache"
 # The resized frames and goal images training reads, in CACHE_DIRNAME (see foam.data.dataset).
@@ -233,7 +233,7 @@ def write_episode(
         raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
     image_filters = _image_filters(codec)
     path.parent.mkdir(parents=True, exist_ok=True)
-    temp = _temp_path_for(path)
+    temp = process_temp_path(path)  # hidden, and without the .hdf5 suffix
     try:
         with h5py.File(temp, "w") as file:
             _write_contents(file, episode, image_filters)
@@ -244,11 +244,6 @@ def write_episode(
         raise
     _fsync_path(path.parent)
     return path
-
-
-def _temp_path_for(path: Path) -> Path:
-    """The name a file is written under before its rename; hidden and without ``.hdf5`` suffix."""
-    return path.with_name(f".{path.name}.{os.getpid()}{TEMP_SUFFIX}")
 
 
 def _image_filters(codec: Codec) -> dict[str, Any]:

@@ -43,6 +43,7 @@ from foam.data.episode import (
     read_info,
     validate_episode,
 )
+from foam.files import process_temp_path
 
 CODEBASE_VERSION = "v3.0"
 ROBOT_TYPE = "foam_dual_ur3e"
@@ -102,7 +103,7 @@ def export_lerobot(
     check_consistent(infos)
 
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    staging = out_dir.with_name(f".{out_dir.name}.{os.getpid()}.tmp")
+    staging = process_temp_path(out_dir)
     shutil.rmtree(staging, ignore_errors=True)
     try:
         result = _Exporter(staging, files, vcodec).run()

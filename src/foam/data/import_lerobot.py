@@ -27,7 +27,6 @@ beside ``out`` under a temporary name and renamed when every episode is written.
 from __future__ import annotations
 
 import json
-import os
 import re
 import shutil
 from collections.abc import Iterator, Sequence
@@ -39,6 +38,7 @@ import numpy as np
 
 from foam.data.episode import GOAL_CAMERA, Codec, Episode, write_episode
 from foam.errors import InputFileError, reading
+from foam.files import process_temp_path
 
 __all__ = ["LeRobotImport", "import_lerobot", "parse_cameras"]
 
@@ -91,7 +91,7 @@ def import_lerobot(src: str | Path, out: str | Path, *, state_key: str = "observ
     from tqdm import tqdm
 
     out.parent.mkdir(parents=True, exist_ok=True)
-    staging = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+    staging = process_temp_path(out)
     shutil.rmtree(staging, ignore_errors=True)
     frames = 0
     try:

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from foam.files import TEMP_SUFFIX
 from foam.workers import spawn_pool
 
 SEED_STRIDE = 100_003
@@ -225,7 +226,7 @@ def record(tasks: list[str], episodes: int, out: str | Path, seed: int = 0, imag
             if _is_complete(path):
                 skipped += 1
                 continue
-            for stale in path.parent.glob(f".{path.name}.*.tmp"):
+            for stale in path.parent.glob(f".{path.name}.*{TEMP_SUFFIX}"):
                 stale.unlink()  # left by a recorder that was killed mid-write
             jobs.append(RecordJob(task, index, seed, path, tuple(image_size), tuple(cameras), max_attempts, max_steps,
                                   tuple(sorted(options.items())), codec, execution_noise))

@@ -19,6 +19,7 @@ import numpy as np
 
 from foam.data.episode import column_names, files_fingerprint, read_episode
 from foam.errors import InputFileError, reading
+from foam.files import process_temp_path
 
 logger = logging.getLogger(__name__)
 
@@ -85,7 +86,7 @@ class NormStats:
         """Write JSON atomically (temp file + rename), so readers never see half a file."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        temp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        temp = process_temp_path(path)
         temp.write_text(json.dumps(self.to_dict(), indent=2))
         os.replace(temp, path)
         return path
