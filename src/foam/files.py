@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import secrets
 from pathlib import Path
 
@@ -30,5 +31,5 @@ def process_temp_path(path: Path) -> Path:
 
 def temp_owner(temp: Path) -> int | None:
     """The pid in a ``process_temp_path`` name; None for any other name."""
-    _, pid, suffix = ("", "", "", *temp.name.rsplit(".", 2))[-3:]
-    return int(pid) if temp.name.startswith(".") and pid.isdigit() and f".{suffix}" == TEMP_SUFFIX else None
+    match = re.fullmatch(rf"\..+\.(\d+){re.escape(TEMP_SUFFIX)}", temp.name)
+    return int(match[1]) if match else None
