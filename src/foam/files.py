@@ -10,7 +10,7 @@ from pathlib import Path
 TEMP_SUFFIX = ".tmp"
 
 
-def temp_path_beside(path: Path, suffix: str = ".tmp") -> Path:
+def temp_path_beside(path: Path, suffix: str = TEMP_SUFFIX) -> Path:
     """A new, empty, hidden file in ``path``'s folder. It is created like a plain
     ``open(path, "w")``, so it gets the umask's permissions (mkstemp's 0600 would survive the
     rename)."""
