@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from foam.data.episode import check_dir, read_episode, validate_episode
-from foam.data.record import RecordError, record
+from foam.data.record import RecordError, episode_path, record
 
 TASK = "pick_left_red_block"
 FAST = dict(image_size=(24, 32), max_steps=230, progress=False)
@@ -66,12 +66,14 @@ def test_killed_recording_leaves_no_whole_looking_file_and_resume_completes(tmp_
     process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 240
     killed_dir = tmp_path / "killed"
-    # Kill while a temp file is being written (after at least one finished episode).
-    while time.time() < deadline:
-        temps = list(killed_dir.glob(".*.tmp")) if killed_dir.exists() else []
+    # Kill while a temp file is being written (after at least one finished episode). Not the last
+    # episode's: its rename can land between seeing the temp and the kill, leaving all 3 finished.
+    last = f".{episode_path(killed_dir, TASK, 2).name}."
+    while time.time() < deadline and process.poll() is None:
+        temps = [t for t in killed_dir.glob(".*.tmp") if not t.name.startswith(last)] if killed_dir.exists() else []
         if temps and list(killed_dir.glob("*.hdf5")):
             break
-        time.sleep(0.02)
+        time.sleep(0.002)
     process.send_signal(signal.SIGKILL)
     process.wait()
     for temp in killed_dir.glob(".*"):
