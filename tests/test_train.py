@@ -14,6 +14,7 @@ from safetensors.torch import load_file
 
 from foam.data.episode import write_episode
 from foam.data.synthetic import synthetic_episode
+from foam.machine import arithmetic_fingerprint
 from foam.policy.config import POLICIES, PolicyConfig
 from foam.policy.language import InstructionTable
 from foam.policy.policy import FoamPolicy
@@ -267,6 +268,38 @@ def test_a_checkpoint_older_than_a_config_field_resumes_with_its_default(data_di
     with pytest.raises(ResumeMismatchError, match="query_every"):
         run(data_dir, out, steps=4, resume=True,
             policy_overrides={**tiny_overrides("foam"), "query_every": 2})
+
+
+def test_a_resume_on_another_kind_of_machine_warns_and_goes_on(data_dir, tmp_path, caplog):
+    out = tmp_path / "run"
+    run(data_dir, out, steps=2, save_every=1, eval_every=0)
+    state_file = out / "checkpoints" / "last" / "training_state" / "state.json"
+    state = json.loads(state_file.read_text())
+    assert state["machine"] == arithmetic_fingerprint(torch.device("cpu"))
+    with caplog.at_level("WARNING", logger="foam.train"):
+        run(data_dir, out, steps=3, save_every=1, eval_every=0, resume=True)
+    assert "another kind of machine" not in caplog.text  # same machine: silent
+
+    state_file = out / "checkpoints" / "last" / "training_state" / "state.json"
+    state = json.loads(state_file.read_text())
+    machine = state["machine"]
+    state["machine"] = {**machine, "cpu": "Other CPU (family 25, model 17)", "threads": "64"}
+    state_file.write_text(json.dumps(state))
+    with caplog.at_level("WARNING", logger="foam.train"):
+        result = run(data_dir, out, steps=4, save_every=1, eval_every=0, resume=True)
+    assert result.start_step == 3 and result.step == 4
+    assert f"cpu: Other CPU (family 25, model 17) -> {machine['cpu']}" in caplog.text
+    assert f"threads: 64 -> {machine['threads']}" in caplog.text
+    assert "torch:" not in caplog.text  # only what differs is named
+
+    caplog.clear()
+    state_file = out / "checkpoints" / "last" / "training_state" / "state.json"
+    state = json.loads(state_file.read_text())
+    del state["machine"]  # a checkpoint older than the fingerprint: nothing to compare with
+    state_file.write_text(json.dumps(state))
+    with caplog.at_level("WARNING", logger="foam.train"):
+        run(data_dir, out, steps=5, save_every=1, eval_every=0, resume=True)
+    assert "another kind of machine" not in caplog.text
 
 
 def test_resume_at_the_last_step_trains_nothing(foam_run, data_dir):

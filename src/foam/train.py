@@ -12,7 +12,7 @@ The output folder (interfaces.md, "Training output folder")::
                                    instructions.safetensors (InstructionTable), train_config.json,
                                    dataset.json (the episodes' recorded shapes, fps and tasks)
     DIR/checkpoints/<step>/training_state/
-                                   state.json (step, sampler position, data split),
+                                   state.json (step, sampler position, data split, machine),
                                    optimizer.safetensors + optimizer.json, scheduler.json,
                                    rng_state_<rank>.json (python, numpy, torch, cuda)
     DIR/checkpoints/last           link to the newest <step> (a file naming it where links fail)
@@ -26,8 +26,9 @@ Exact resume. ``steps`` is the run's total; ``resume=True`` continues from ``las
 that decides the rest of the run is restored: weights, AdamW moments, scheduler, the data
 stream's position (an endless seeded permutation stream, see ``ResumableSampler``) and the RNG
 states the forward pass draws from (dropout masks, the CVAE's latent sample). So N steps in
-one go and N/2 + resume + N/2 give bit-identical weights on CPU. Validation runs under a
-forked, fixed-seed RNG, so evaluating more or less often never changes training.
+one go and N/2 + resume + N/2 give bit-identical weights on CPU, on one kind of machine: a
+resume on a CPU, thread count or torch of another kind (``foam.machine``) warns. Validation
+runs under a forked, fixed-seed RNG, so evaluating more or less often never changes training.
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ from torch.utils.data import DataLoader, Sampler, default_collate
 from foam.data.dataset import EpisodeDataset, ResumableSampler, default_cache_dir, split_episodes
 from foam.data.episode import describe_episodes, episode_files, read_info
 from foam.data.stats import load_or_compute_stats
+from foam.machine import arithmetic_fingerprint, fingerprint_differences
 from foam.policy.config import PolicyConfig
 from foam.policy.language import InstructionTable
 from foam.policy.policy import (
@@ -331,7 +333,8 @@ class _Run:
             sampler = {key: int(state["sampler"][key])
                        for key in ("seed", "num_samples", "epoch", "position")}
             state = {"split": state["split"], "world_size": int(state["world_size"]),
-                     "sampler": sampler, "step": int(state["step"])}
+                     "sampler": sampler, "step": int(state["step"]),
+                     "machine": dict(state.get("machine") or {})}
         if state["split"] != self.split:
             raise ResumeMismatchError(
                 f"cannot resume {self.out}: the episodes in {self.config.data} split differently "
@@ -343,6 +346,13 @@ class _Run:
                 f"cannot resume {self.out}: it was trained on {state['world_size']} processes, "
                 f"this run has {self.accelerator.num_processes}; the batch per step would change"
             )
+        saved_machine = state["machine"]  # empty in checkpoints older than the fingerprint
+        differences = fingerprint_differences(saved_machine, arithmetic_fingerprint(self.device))
+        if saved_machine and differences:
+            # Not an error: the run continues correctly, it is only not bit-identical any more.
+            logger.warning("resuming %s on another kind of machine (%s): training goes on, but its "
+                           "results will not be bit-identical to an uninterrupted run on either",
+                           self.out, "; ".join(differences))
         # Nothing is written before this returns (the run log opens after), so a damaged file
         # stops the resume with the run folder as it was.
         with reading_state(checkpoint / WEIGHTS_FILE):
@@ -537,6 +547,7 @@ class _Run:
                 "sampler": self.stream.state_dict(consumed),
                 "world_size": accelerator.num_processes,
                 "split": self.split,
+                "machine": arithmetic_fingerprint(self.device),
             }
             (state_dir / STATE_FILE).write_text(json.dumps(state, indent=2) + "\n")
         accelerator.wait_for_everyone()

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from foam.errors import CHECKPOINT_FIX, InputFileError, reading
+from foam.files import process_temp_path
 
 MODEL_NAME = "sentence-transformers/all-MiniLM-L6-v2"
 EMBEDDING_DIM = 384
@@ -116,7 +117,7 @@ class InstructionTable:
         path.parent.mkdir(parents=True, exist_ok=True)
         texts = self.instructions
         matrix = np.ascontiguousarray(self.stack(texts))
-        temp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        temp = process_temp_path(path)
         metadata = {"instructions": json.dumps(texts), "model": self.model}
         save_file({_TABLE_KEY: matrix}, temp, metadata=metadata)
         os.replace(temp, path)

@@ -39,7 +39,6 @@ import contextlib
 import fcntl
 import json
 import os
-import platform
 import shutil
 import statistics
 import sys
@@ -50,6 +49,8 @@ from pathlib import Path
 from typing import Any
 
 from foam.errors import reading
+from foam.files import process_temp_path
+from foam.machine import describe as machine_description
 from foam.study.config import RUN_CONTROL, Study, TrainSpec, load_study
 from foam.study.report import (
     RESULTS_DIR,
@@ -105,7 +106,7 @@ def _say(text: str) -> None:
 
 def _write_json(path: Path, obj: Any) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    temp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    temp = process_temp_path(path)
     temp.write_text(json.dumps(obj, indent=2) + "\n", encoding="utf-8")
     os.replace(temp, path)
 
@@ -130,16 +131,6 @@ def _jsonl(path: Path) -> list[dict[str, Any]]:
         if isinstance(record, dict):
             records.append(record)
     return records
-
-
-def _machine() -> str:
-    model = platform.processor() or platform.machine()
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    return f"{model}, {os.cpu_count()} logical CPUs, {platform.system()} {platform.release()}"
 
 
 class _Timings:
@@ -167,7 +158,7 @@ class _Timings:
                 named = self.data.setdefault(stage, {})
                 named[name] = named.get(name, 0.0) + seconds
             # A study run one policy per call may span machines: each stage keeps its own.
-            machine = _machine()
+            machine = machine_description()
             self.data["machine"] = machine
             self.data.setdefault("machines", {})[stage if name is None else f"{stage} {name}"] = machine
             _write_json(self.path, self.data)

@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from foam.files import process_temp_path
 from foam.goal.providers import GoalProvider, _LRU
 
 GOAL_CAMERA = "head"
@@ -130,7 +131,7 @@ class ImaginedGoals:
                                   [generation_seed(info.instruction, info.seed)], self.steps)[0]
             target = self._path(path)
             target.parent.mkdir(parents=True, exist_ok=True)
-            temp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
+            temp = process_temp_path(target)
             with open(temp, "wb") as file:
                 np.save(file, goal)
             os.replace(temp, target)
