@@ -280,7 +280,6 @@ def test_a_resume_on_another_kind_of_machine_warns_and_goes_on(data_dir, tmp_pat
         run(data_dir, out, steps=3, save_every=1, eval_every=0, resume=True)
     assert "another kind of machine" not in caplog.text  # same machine: silent
 
-    state_file = out / "checkpoints" / "last" / "training_state" / "state.json"
     state = json.loads(state_file.read_text())
     machine = state["machine"]
     state["machine"] = {**machine, "cpu": "Other CPU (family 25, model 17)", "threads": "64"}
@@ -293,7 +292,6 @@ def test_a_resume_on_another_kind_of_machine_warns_and_goes_on(data_dir, tmp_pat
     assert "torch:" not in caplog.text  # only what differs is named
 
     caplog.clear()
-    state_file = out / "checkpoints" / "last" / "training_state" / "state.json"
     state = json.loads(state_file.read_text())
     del state["machine"]  # a checkpoint older than the fingerprint: nothing to compare with
     state_file.write_text(json.dumps(state))

@@ -8,6 +8,7 @@ So the CPU's family, model and instruction set extensions count, not its name al
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import os
 import platform
@@ -21,6 +22,8 @@ if TYPE_CHECKING:
 _CPU_ID_KEYS = ("cpu family", "model", "stepping", "CPU implementer", "CPU part")
 
 
+# Fixed for the process: read once, not at every checkpoint (the file is large on many cores).
+@functools.cache
 def _cpuinfo() -> dict[str, str]:
     """The first processor's /proc/cpuinfo fields; empty where there is none (macOS, Windows)."""
     fields: dict[str, str] = {}
