@@ -3,7 +3,9 @@ per-task split and the resumable sampler."""
 
 from __future__ import annotations
 
+import os
 import pickle
+import shutil
 from itertools import islice
 from pathlib import Path
 
@@ -135,6 +137,30 @@ def test_frames_are_resized_once_and_then_read_from_the_cache(
     with pytest.raises(AssertionError, match="decoded again"):
         EpisodeDataset(files, chunk_size=10, image_size=(12, 16), instruction_embeddings=FakeTable(),
                        cache_dir=files[0].parent / "cache")
+
+
+def test_a_moved_or_linked_dataset_keeps_its_frame_cache_and_a_changed_one_does_not(
+    files: list[Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    first = make_dataset(files)
+    # A study seeded from another one's recording: hard links (cp -al) in another folder.
+    linked = tmp_path / "elsewhere" / "data"
+    linked.mkdir(parents=True)
+    for path in files:
+        os.link(path, linked / path.name)
+    shutil.copytree(files[0].parent / "cache", linked / "cache")
+    linked_files = [linked / path.name for path in files]
+
+    def no_decoding(*args: object, **kwargs: object):
+        raise AssertionError("frames were decoded again although cached")
+
+    monkeypatch.setattr(dataset_module, "iter_frames", no_decoding)
+    torch.testing.assert_close(make_dataset(linked_files)[40]["images"], first[40]["images"])
+    # Rewriting an episode changes its size or time: the cache is built again.
+    write_episode(linked_files[1], synthetic_episode(np.random.default_rng(5), length=24, image_size=(48, 64),
+                                                     cameras=("head", "wrist_left")), overwrite=True)
+    with pytest.raises(AssertionError, match="decoded again"):
+        make_dataset(linked_files)
 
 
 def test_memory_mapped_and_pickled_datasets_give_the_same_samples(files: list[Path]) -> None:

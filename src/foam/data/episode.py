@@ -438,11 +438,17 @@ def episode_files(directory: str | Path) -> list[Path]:
 
 
 def files_fingerprint(files: Sequence[str | Path]) -> str:
-    """A short key that changes when the set of files, or any file's content, changes."""
+    """A short key that changes when the set of files, or any file's content, changes.
+
+    Files are named relative to their common folder, so a dataset that is moved, or copied
+    with its times kept (``cp -al``, ``cp -a``, ``rsync -a``), keeps its key and the caches
+    built for it (a frame cache is tens of GB and minutes to build)."""
+    paths = sorted(Path(p).resolve() for p in files)
+    root = Path(os.path.commonpath([path.parent for path in paths])) if paths else Path()
     digest = hashlib.sha256()
-    for path in sorted(Path(p).resolve() for p in files):
+    for path in paths:
         status = path.stat()
-        digest.update(f"{path}\0{status.st_size}\0{status.st_mtime_ns}\n".encode())
+        digest.update(f"{path.relative_to(root).as_posix()}\0{status.st_size}\0{status.st_mtime_ns}\n".encode())
     return digest.hexdigest()[:16]
 
 
