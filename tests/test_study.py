@@ -487,6 +487,7 @@ def test_object_study_is_cpu_goal_on_the_28_object_tasks():
     assert dataclasses.replace(budget.train, steps=objects.train.steps) == objects.train
     assert (budget.data, budget.eval, budget.policies) == (objects.data, objects.eval, objects.policies)
 
+
 def test_markers_and_transfer_study_is_cpu_goal_on_the_40_remaining_block_tasks():
     from foam.sim.registry import select_tasks
 
@@ -501,6 +502,11 @@ def test_markers_and_transfer_study_is_cpu_goal_on_the_40_remaining_block_tasks(
     for other in (cpu, objects):
         assert not set(recorded) & {task.name for task in select_tasks(list(other.eval.tasks))}
     _assert_same_recipe_and_budget(blocks, cpu)
+    # Its budget check doubles the steps and changes nothing else (a step-6,000 run resumes into it).
+    budget = load_study(REPO / "studies" / "cpu_markers_transfer_budget.toml")
+    assert budget.train.steps == 2 * blocks.train.steps
+    assert dataclasses.replace(budget.train, steps=blocks.train.steps) == blocks.train
+    assert (budget.data, budget.eval, budget.policies) == (blocks.data, blocks.eval, blocks.policies)
 
 
 # --- checkpoint selection on validation seeds ----------------------------------------------------
