@@ -507,6 +507,11 @@ def test_markers_and_transfer_study_is_cpu_goal_on_the_40_remaining_block_tasks(
     assert budget.train.steps == 2 * blocks.train.steps
     assert dataclasses.replace(budget.train, steps=blocks.train.steps) == blocks.train
     assert (budget.data, budget.eval, budget.policies) == (blocks.data, blocks.eval, blocks.policies)
+    # The second doubles it again (a step-12,000 run of the first resumes into it).
+    budget_24k = load_study(REPO / "studies" / "cpu_markers_transfer_budget_24k.toml")
+    assert budget_24k.train.steps == 2 * budget.train.steps
+    assert dataclasses.replace(budget_24k.train, steps=budget.train.steps) == budget.train
+    assert (budget_24k.data, budget_24k.eval, budget_24k.policies) == (budget.data, budget.eval, budget.policies)
 
 
 # --- checkpoint selection on validation seeds ----------------------------------------------------
