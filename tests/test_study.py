@@ -443,12 +443,8 @@ def test_committed_studies_load_with_the_documented_scale():
     seed1 = load_study(REPO / "studies" / "cpu_goal_seed1.toml")
     assert seed1.train.seed == 1 and dataclasses.replace(seed1.train, seed=goal.train.seed) == goal.train
     assert (seed1.data, seed1.eval, seed1.policies) == (goal.data, goal.eval, goal.policies)
-    # Its budget check doubles the steps and changes nothing else, so a cpu_goal run's step-6,000
-    # checkpoint resumes into it (the trainer lets only run-control fields, steps among them, differ).
-    goal_budget = load_study(REPO / "studies" / "cpu_goal_budget.toml")
-    assert goal_budget.train.steps == 2 * goal.train.steps
-    assert dataclasses.replace(goal_budget.train, steps=goal.train.steps) == goal.train
-    assert (goal_budget.data, goal_budget.eval, goal_budget.policies) == (goal.data, goal.eval, goal.policies)
+    # Its budget check doubles the steps and changes nothing else (a step-6,000 run resumes into it).
+    _assert_doubles_the_steps_only(load_study(REPO / "studies" / "cpu_goal_budget.toml"), goal)
     budget = load_study(REPO / "studies" / "cpu_budget.toml")
     assert budget.names == ["foam", "mt_act", "baku", "gimg_act", "foam_no_fa"]
     assert budget.train.steps == 2 * cpu.train.steps
@@ -458,6 +454,14 @@ def test_committed_studies_load_with_the_documented_scale():
     assert {k: v for k, v in vars(budget.train).items() if k not in same} == \
         {k: v for k, v in vars(cpu.train).items() if k not in same}
 
+
+
+def _assert_doubles_the_steps_only(budget, study):
+    """A budget check: twice the steps, nothing else changed, so a run of `study` resumes into it
+    (the trainer lets only run-control fields, steps among them, differ)."""
+    assert budget.train.steps == 2 * study.train.steps
+    assert dataclasses.replace(budget.train, steps=study.train.steps) == study.train
+    assert (budget.data, budget.eval, budget.policies) == (study.data, study.eval, study.policies)
 
 
 def _assert_same_recipe_and_budget(study, reference):
@@ -482,10 +486,7 @@ def test_object_study_is_cpu_goal_on_the_28_object_tasks():
     assert not set(recorded) & {task.name for task in select_tasks(list(cpu.eval.tasks))}
     _assert_same_recipe_and_budget(objects, cpu)
     # Its budget check doubles the steps and changes nothing else (a step-6,000 run resumes into it).
-    budget = load_study(REPO / "studies" / "cpu_objects_budget.toml")
-    assert budget.train.steps == 2 * objects.train.steps
-    assert dataclasses.replace(budget.train, steps=objects.train.steps) == objects.train
-    assert (budget.data, budget.eval, budget.policies) == (objects.data, objects.eval, objects.policies)
+    _assert_doubles_the_steps_only(load_study(REPO / "studies" / "cpu_objects_budget.toml"), objects)
 
 
 def test_markers_and_transfer_study_is_cpu_goal_on_the_40_remaining_block_tasks():
@@ -504,14 +505,9 @@ def test_markers_and_transfer_study_is_cpu_goal_on_the_40_remaining_block_tasks(
     _assert_same_recipe_and_budget(blocks, cpu)
     # Its budget check doubles the steps and changes nothing else (a step-6,000 run resumes into it).
     budget = load_study(REPO / "studies" / "cpu_markers_transfer_budget.toml")
-    assert budget.train.steps == 2 * blocks.train.steps
-    assert dataclasses.replace(budget.train, steps=blocks.train.steps) == blocks.train
-    assert (budget.data, budget.eval, budget.policies) == (blocks.data, blocks.eval, blocks.policies)
+    _assert_doubles_the_steps_only(budget, blocks)
     # The second doubles it again (a step-12,000 run of the first resumes into it).
-    budget_24k = load_study(REPO / "studies" / "cpu_markers_transfer_budget_24k.toml")
-    assert budget_24k.train.steps == 2 * budget.train.steps
-    assert dataclasses.replace(budget_24k.train, steps=budget.train.steps) == budget.train
-    assert (budget_24k.data, budget_24k.eval, budget_24k.policies) == (budget.data, budget.eval, budget.policies)
+    _assert_doubles_the_steps_only(load_study(REPO / "studies" / "cpu_markers_transfer_budget_24k.toml"), budget)
 
 
 # --- checkpoint selection on validation seeds ----------------------------------------------------
