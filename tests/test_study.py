@@ -411,6 +411,56 @@ def test_a_bad_study_file_is_one_line_naming_the_file_key_and_fix(tmp_path, caps
     assert not out.exists()  # checked before anything is written
 
 
+
+def _extending(folder: Path, parent: str | Path, body: str = "", name: str = "child.toml") -> Path:
+    path = folder / name
+    path.write_text(f'[study]\nextends = "{parent}"\n{body}')
+    return path
+
+
+def test_a_study_extends_another_table_by_table_and_replaces_its_policies(tmp_path):
+    parent = load_study(SMOKE)
+    child = load_study(_extending(tmp_path, SMOKE, "[train]\nsteps = 8\n[train.set]\nkl_weight = 5.0\n[policies.foam]\n"))
+    assert child.name == "child"  # its own file's name, not its parent's
+    assert (child.data, child.eval, child.select) == (parent.data, parent.eval, parent.select)
+    assert child.train == dataclasses.replace(parent.train, steps=8, overrides={**parent.train.overrides, "kl_weight": 5.0})
+    # [train.set] merges key by key (the parent's widths and image size stay); [policies] is replaced whole.
+    assert child.names == ["foam"]
+    assert child.policy("foam").overrides == {**parent.policy("foam").overrides, "kl_weight": 5.0}
+    # A chain, with a path relative to the extending file.
+    grandchild = load_study(_extending(tmp_path, "child.toml", 'name = "third"\n[eval]\ntrials = 3\n', "third.toml"))
+    assert (grandchild.name, grandchild.eval.trials, grandchild.train.steps, grandchild.names) == ("third", 3, 8, ["foam"])
+
+
+@pytest.mark.parametrize(("extends", "message"), [
+    ('"missing.toml"', "study.extends names"),
+    ('"bad.toml"', "study.extends = 'bad.toml' closes a loop (bad.toml -> bad.toml); let one study"),
+    ("3", "study.extends = 3 is invalid; give the parent study's path relative to this file"),
+])
+def test_a_bad_extends_is_one_line_naming_the_file(tmp_path, capsys, extends, message):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(f"[study]\nextends = {extends}\n")
+    out = tmp_path / "out"
+    assert cli.main(["study", "run", str(bad), "--out", str(out)]) == 2
+    error = capsys.readouterr().err.strip()
+    assert error.startswith(f"foam study: error: {bad}: ") and "\n" not in error
+    assert message in error
+    assert not out.exists()
+
+
+def test_the_folder_copy_of_an_extending_study_stands_alone(smoke, tmp_path):
+    folder = tmp_path / "folder"
+    shutil.copytree(smoke, folder)  # follows checkpoints/last: a folder now, the runs stay trained
+    assert not (folder / "runs" / "foam" / "checkpoints" / "last").is_symlink()
+    child = _extending(tmp_path, SMOKE)  # the smoke study under another file: the same experiment
+    run = run_study(child, folder)
+    assert {"record", "train foam", "train mt_act"} <= set(run.skipped)
+    copy = (folder / "study.toml").read_text()
+    assert "extends" not in copy.split("\n\n", 1)[1] and load_study(folder / "study.toml") == load_study(child)
+    child.unlink()
+    assert rebuild_report(folder).report["policies"].keys() == set(POLICIES)
+
+
 def test_unknown_policies_and_another_study_in_the_same_folder_are_refused(smoke, tmp_path, capsys):
     assert cli.main(["study", "run", str(SMOKE), "--out", str(tmp_path / "o"), "--policies", "bakuu"]) == 2
     assert "--policies bakuu: not in the study; its policies are foam, mt_act" in capsys.readouterr().err
@@ -422,6 +472,15 @@ def test_unknown_policies_and_another_study_in_the_same_folder_are_refused(smoke
     assert "was started from another study (train.steps = 4 (now 5))" in error and error.count("\n") == 1
     assert (smoke / "study.toml").read_text() == before
 
+
+
+STUDY_FILES = sorted((REPO / "studies").glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", STUDY_FILES, ids=[path.stem for path in STUDY_FILES])
+def test_every_committed_study_file_loads_under_its_own_name(path):
+    # Most extend another: an edit to a parent must leave every child valid.
+    assert load_study(path).name == path.stem
 
 def test_committed_studies_load_with_the_documented_scale():
     cpu = load_study(REPO / "studies" / "cpu.toml")
@@ -508,6 +567,48 @@ def test_markers_and_transfer_study_is_cpu_goal_on_the_40_remaining_block_tasks(
     _assert_doubles_the_steps_only(budget, blocks)
     # The second doubles it again (a step-12,000 run of the first resumes into it).
     _assert_doubles_the_steps_only(load_study(REPO / "studies" / "cpu_markers_transfer_budget_24k.toml"), budget)
+    # Its second training seed: nothing else differs, so `foam study pool` takes the two folders.
+    seed1 = load_study(REPO / "studies" / "cpu_markers_transfer_budget_seed1.toml")
+    assert seed1.train == dataclasses.replace(budget.train, seed=1)
+    assert (seed1.data, seed1.eval, seed1.policies) == (budget.data, budget.eval, budget.policies)
+
+
+def test_foresight_study_varies_only_the_foresight_weight_of_the_budget_study():
+    from foam.policy.config import PolicyConfig
+
+    budget, foresight = (load_study(REPO / "studies" / f"{name}.toml")
+                         for name in ("cpu_markers_transfer_budget", "cpu_markers_transfer_foresight"))
+    # Same data, recipe, budget and evaluation: the budget study's FoAM and FoAM w/o FA runs are its.
+    assert (foresight.data, foresight.train, foresight.eval) == (budget.data, budget.train, budget.eval)
+    assert foresight.names == ["foam", "foam_fw05", "foam_no_fa"]
+    assert all(foresight.policy(name) == budget.policy(name) for name in ("foam", "foam_no_fa"))
+    variant, foam = foresight.policy("foam_fw05"), foresight.policy("foam")
+    assert variant.policy == "foam" and variant.preset == foam.preset
+    assert {k: v for k, v in variant.overrides.items() if k != "foresight_weight"} == foam.overrides
+    assert variant.overrides["foresight_weight"] == 0.5
+    assert PolicyConfig.preset("foam", foam.preset).foresight_weight == 2.0  # the paper's beta
+
+
+
+COMMITTED_STUDIES = sorted(path.parent for path in (REPO / "docs" / "results").glob("*/study.toml"))
+
+
+@pytest.mark.parametrize("folder", COMMITTED_STUDIES, ids=[folder.name for folder in COMMITTED_STUDIES])
+def test_committed_report_is_what_its_committed_results_rebuild(folder):
+    """docs/results.md quotes these reports: each must be what `foam study report` makes of the
+    committed study.toml, results and timings today, not what an older report builder wrote."""
+    from foam.study.report import build_report, report_markdown
+
+    timings = json.loads((folder / "timings.json").read_text()) if (folder / "timings.json").is_file() else {}
+    built = json.loads(json.dumps(build_report(folder, load_study(folder / "study.toml"), timings)))
+    assert built == json.loads((folder / "report.json").read_text())
+    assert report_markdown(built) == (folder / "report.md").read_text()
+    assert (folder / "report.png").is_file() == any(entry["evaluated"] for entry in built["policies"].values())
+
+
+def test_committed_studies_are_found():
+    assert {"study_cpu", "study_cpu_goal", "study_cpu_markers_transfer_budget"} <= \
+        {folder.name for folder in COMMITTED_STUDIES}
 
 
 # --- checkpoint selection on validation seeds ----------------------------------------------------

@@ -412,3 +412,16 @@ def test_two_process_cpu_ddp_trains_and_resumes_exactly(data_dir, tmp_path):
     resumed = load_file(tmp_path / "resumed" / "checkpoints" / "000004" / "model.safetensors")
     assert straight.keys() == resumed.keys()
     assert all(torch.equal(straight[key], resumed[key]) for key in straight)
+
+
+def test_a_copied_run_whose_last_link_became_a_folder_still_moves_last(tmp_path):
+    """`cp -r` and shutil.copytree follow checkpoints/last: the next save must still point it."""
+    from foam.train_io import last_checkpoint, point_last
+
+    checkpoints = tmp_path / "run" / "checkpoints"
+    for name in ("000004", "last", "000008"):  # "last": the copy of 000004 the link became
+        (checkpoints / name).mkdir(parents=True)
+        (checkpoints / name / "model.safetensors").write_text(name)
+    point_last(checkpoints, "000008")
+    assert (checkpoints / "last").is_symlink() and last_checkpoint(tmp_path / "run").name == "000008"
+    assert (checkpoints / "000004" / "model.safetensors").read_text() == "000004"

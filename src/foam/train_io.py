@@ -91,7 +91,12 @@ def point_last(checkpoints: Path, name: str) -> None:
         temp.symlink_to(name, target_is_directory=True)
     except OSError:
         temp.write_text(name + "\n")
-    os.replace(temp, checkpoints / LAST)
+    last = checkpoints / LAST
+    if last.is_dir() and not last.is_symlink():
+        # A copied run whose copy followed the link: "last" is a duplicate of its step folder,
+        # and a link cannot replace a directory.
+        shutil.rmtree(last)
+    os.replace(temp, last)
 
 
 def save_optimizer(optimizer: torch.optim.Optimizer, directory: Path) -> None:

@@ -2,7 +2,10 @@
 
 Layout (``studies/smoke.toml`` is the smallest complete example)::
 
-    [study]   name, reference (the policy every other one is compared with), workers
+    [study]   name (default: the file's name), reference (the policy every other one is
+              compared with), workers, extends (a parent study file, relative to this one:
+              its tables with this file's keys over them; a [policies] table here replaces
+              the parent's whole)
     [data]    tasks (selectors as ``foam record``), episodes per task, size [H, W], cameras,
               seed, max_attempts
     [train]   preset, steps, batch_size (the budget every policy gets), seed, log_every,
@@ -34,10 +37,11 @@ from typing import Any
 from foam.errors import InputFileError
 from foam.policy.config import POLICIES, PRESETS, PolicyConfig, PolicyFeatures
 
-__all__ = ["DataSpec", "EvalSpec", "PolicySpec", "SelectSpec", "Study", "TrainSpec", "load_study",
-           "parse_study"]
+__all__ = ["DataSpec", "EvalSpec", "PolicySpec", "SelectSpec", "Study", "TrainSpec", "extends_document",
+           "load_study", "parse_study", "study_document"]
 
 GOALS = ("oracle", "none", "recorded", "generated")
+EXTENDS = "extends"  # [study] extends = "PARENT.toml"
 MIXED_PRECISIONS = ("no", "bf16")
 # Settings that change no result: a rerun may change them without starting over.
 RUN_CONTROL = frozenset({"workers", "num_workers", "videos"})
@@ -393,15 +397,68 @@ def parse_study(path: str | Path, document: Mapping[str, Any]) -> Study:
 def load_study(path: str | Path) -> Study:
     """Read and check a study file; one InputFileError naming the file and key on any problem."""
     path = Path(path)
+    return parse_study(path, study_document(path))
+
+
+def study_document(path: str | Path) -> dict[str, Any]:
+    """The study file's TOML document with its ``[study] extends`` chain merged in (see
+    :func:`extends_document`); a file that extends nothing is returned as written."""
+    return _resolve_extends(Path(path), ())
+
+
+def extends_document(parent: Mapping[str, Any], child: Mapping[str, Any]) -> dict[str, Any]:
+    """``child`` over ``parent``: tables merge key by key (a key the child gives replaces the
+    parent's), except ``[policies]``, which the child replaces whole when it declares any, so a
+    study can drop policies as well as add them. ``extends`` itself is not kept."""
+    merged = _deep_merge(parent, {key: value for key, value in child.items() if key != "policies"})
+    if "policies" in child:
+        merged["policies"] = child["policies"]
+    if isinstance(merged.get("study"), Mapping):
+        merged["study"] = {key: value for key, value in merged["study"].items() if key != EXTENDS}
+    return merged
+
+
+def _deep_merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    merged = dict(base)
+    for key, value in over.items():
+        both_tables = isinstance(value, Mapping) and isinstance(base.get(key), Mapping)
+        merged[key] = _deep_merge(base[key], value) if both_tables else value
+    return merged
+
+
+def _read_toml(path: Path, referrer: Path | None) -> dict[str, Any]:
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
+        if referrer is not None:
+            raise InputFileError(referrer, f"study.extends names {path}, which is missing",
+                                 "give the parent study's path relative to this file") from None
         raise InputFileError(path, "is missing", "give the path of a study file, e.g. studies/smoke.toml") from None
     except (OSError, UnicodeDecodeError) as error:
         raise InputFileError(path, f"cannot be read ({error})", "check the file") from None
     try:
-        document = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
         raise InputFileError(path, f"is not valid TOML ({error})",
                              "fix the syntax at that line (see https://toml.io)") from None
-    return parse_study(path, document)
+
+
+def _resolve_extends(path: Path, chain: tuple[Path, ...]) -> dict[str, Any]:
+    document = _read_toml(path, chain[-1] if chain else None)
+    meta = document.get("study", {})
+    if not isinstance(meta, Mapping) or EXTENDS not in meta:
+        return document
+    parent_name = meta[EXTENDS]
+    if not isinstance(parent_name, str) or not parent_name:
+        raise InputFileError(path, f"study.extends = {parent_name!r} is invalid",
+                             "give the parent study's path relative to this file, e.g. \"cpu_goal.toml\"")
+    parent_path = (path.parent / parent_name).resolve()
+    here = chain + (path.resolve(),)
+    if parent_path in here:
+        raise InputFileError(path, f"study.extends = {parent_name!r} closes a loop "
+                             f"({' -> '.join(p.name for p in (*here, parent_path))})",
+                             "let one study in the chain extend none")
+    merged = extends_document(_resolve_extends(parent_path, here), document)
+    # The name defaults to this file's, not the parent's: a budget check must not report as its parent.
+    merged["study"] = {**merged["study"], "name": meta.get("name", path.stem)}
+    return merged

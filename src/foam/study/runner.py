@@ -2,7 +2,9 @@
 
 The study folder ``DIR``::
 
-    DIR/study.toml                 the study file, copied at the first run; later runs must agree
+    DIR/study.toml                 the study file, copied at the first run (with the studies
+                                   it extends merged in, so the folder needs no other file);
+                                   later runs must agree
     DIR/data/                      the recorded episodes (``foam record``)
     DIR/runs/<policy>/             each policy's training folder (``foam train --out``)
     DIR/results/<policy>/          its evaluation (``foam eval --out``: results.json, .md, .png,
@@ -43,15 +45,18 @@ import shutil
 import statistics
 import sys
 import time
+import tomllib
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import tomli_w
+
 from foam.errors import reading
 from foam.files import process_temp_path
 from foam.machine import describe as machine_description
-from foam.study.config import RUN_CONTROL, Study, TrainSpec, load_study
+from foam.study.config import EXTENDS, RUN_CONTROL, Study, TrainSpec, load_study, study_document
 from foam.study.report import (
     RESULTS_DIR,
     RESULTS_FILE,
@@ -212,7 +217,7 @@ def _run_state(out: Path) -> dict[str, Any]:
 def _adopt_study(study_path: Path, study: Study, out: Path) -> None:
     """Copy the study file into ``out``, or check it agrees with the one a first run copied."""
     copy = out / STUDY_FILE
-    text = study_path.read_text(encoding="utf-8")
+    text = _self_contained_text(study_path)
     if copy.exists():
         if copy.resolve() == study_path.resolve():
             return
@@ -226,6 +231,16 @@ def _adopt_study(study_path: Path, study: Study, out: Path) -> None:
     temp = copy.with_name(f".{copy.name}.tmp")
     temp.write_text(text, encoding="utf-8")
     os.replace(temp, copy)
+
+
+def _self_contained_text(study_path: Path) -> str:
+    """The study file as written, or, when it extends another, its merged document: a folder's
+    copy must rebuild its report without the studies/ tree it came from."""
+    text = study_path.read_text(encoding="utf-8")
+    if EXTENDS not in tomllib.loads(text).get("study", {}):
+        return text
+    return (f"# {study_path.name} with the studies it extends merged in, written by `foam study run`;\n"
+            f"# edit {study_path.name}, not this copy.\n\n" + tomli_w.dumps(study_document(study_path)))
 
 
 def _select(study: Study, policies: Sequence[str] | None) -> list[str]:
@@ -243,8 +258,14 @@ def _select(study: Study, policies: Sequence[str] | None) -> list[str]:
 def _trained_step(run_dir: Path) -> int | None:
     """The step of ``run_dir/checkpoints/last``, None when there is none."""
     last = run_dir / "checkpoints" / "last"
-    if last.is_symlink() or last.is_dir():
-        name = Path(os.readlink(last)).name if last.is_symlink() else last.resolve().name
+    if last.is_symlink():
+        name = Path(os.readlink(last)).name
+    elif last.is_dir():
+        # A copy that followed the link (cp -r, shutil.copytree): the checkpoint's own state has
+        # the step. Reading the name "last" as no step made the stage delete the run and retrain.
+        with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+            return int(json.loads((last / "training_state" / "state.json").read_text())["step"])
+        return None
     elif last.is_file():
         name = last.read_text().strip()
     else:
