@@ -411,7 +411,6 @@ def test_a_bad_study_file_is_one_line_naming_the_file_key_and_fix(tmp_path, caps
     assert not out.exists()  # checked before anything is written
 
 
-
 def _extending(folder: Path, parent: str | Path, body: str = "", name: str = "child.toml") -> Path:
     path = folder / name
     path.write_text(f'[study]\nextends = "{parent}"\n{body}')
@@ -473,7 +472,6 @@ def test_unknown_policies_and_another_study_in_the_same_folder_are_refused(smoke
     assert (smoke / "study.toml").read_text() == before
 
 
-
 STUDY_FILES = sorted((REPO / "studies").glob("*.toml"))
 
 
@@ -481,6 +479,7 @@ STUDY_FILES = sorted((REPO / "studies").glob("*.toml"))
 def test_every_committed_study_file_loads_under_its_own_name(path):
     # Most extend another: an edit to a parent must leave every child valid.
     assert load_study(path).name == path.stem
+
 
 def test_committed_studies_load_with_the_documented_scale():
     cpu = load_study(REPO / "studies" / "cpu.toml")
@@ -512,7 +511,6 @@ def test_committed_studies_load_with_the_documented_scale():
     same = {"steps", "save_every", "keep_last"}
     assert {k: v for k, v in vars(budget.train).items() if k not in same} == \
         {k: v for k, v in vars(cpu.train).items() if k not in same}
-
 
 
 def _assert_doubles_the_steps_only(budget, study):
@@ -587,7 +585,6 @@ def test_foresight_study_varies_only_the_foresight_weight_of_the_budget_study():
     assert {k: v for k, v in variant.overrides.items() if k != "foresight_weight"} == foam.overrides
     assert variant.overrides["foresight_weight"] == 0.5
     assert PolicyConfig.preset("foam", foam.preset).foresight_weight == 2.0  # the paper's beta
-
 
 
 COMMITTED_STUDIES = sorted(path.parent for path in (REPO / "docs" / "results").glob("*/study.toml"))
