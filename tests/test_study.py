@@ -289,6 +289,9 @@ def test_killed_mid_train_and_mid_eval_then_rerun_gives_the_same_report(smoke, t
     assert not (out / "results" / "foam" / "results.json").exists()
     assert {s["stage"]: s["state"] for s in study_status(out)["stages"]}["eval foam"] == "interrupted"
 
+    # Moved before the rerun: the partial file's header names the checkpoint by its old path.
+    out = out.rename(tmp_path / "moved")
+    partial = out / "results" / "foam" / "episodes.partial.jsonl"
     capsys.readouterr()
     run = run_study(SMOKE, out)
     assert run.skipped == ["record", "train foam"] and "eval foam" in run.done
@@ -453,11 +456,29 @@ def test_the_folder_copy_of_an_extending_study_stands_alone(smoke, tmp_path):
     assert not (folder / "runs" / "foam" / "checkpoints" / "last").is_symlink()
     child = _extending(tmp_path, SMOKE)  # the smoke study under another file: the same experiment
     run = run_study(child, folder)
-    assert {"record", "train foam", "train mt_act"} <= set(run.skipped)
+    # Nothing runs again: results name their checkpoint by its place in the folder, not its path.
+    assert run.done == [] and run.skipped == ["record", "train foam", "eval foam", "train mt_act", "eval mt_act"]
     copy = (folder / "study.toml").read_text()
     assert "extends" not in copy.split("\n\n", 1)[1] and load_study(folder / "study.toml") == load_study(child)
     child.unlink()
     assert rebuild_report(folder).report["policies"].keys() == set(POLICIES)
+
+
+def test_a_checkpoint_is_known_by_its_place_in_the_study_folder(tmp_path):
+    from foam.study.runner import _checkpoint_place, _same_header
+
+    here = tmp_path / "here" / "runs" / "foam" / "checkpoints"
+    copied_last = here / "last"  # a copy that followed the link: a folder holding step 4's state
+    (copied_last / "training_state").mkdir(parents=True)
+    (copied_last / "training_state" / "state.json").write_text(json.dumps({"step": 4}))
+    step4 = _checkpoint_place("/elsewhere/study/runs/foam/checkpoints/000004")
+    assert _checkpoint_place(here / "000004") == step4 == _checkpoint_place(copied_last)
+    assert _checkpoint_place(here / "000002") != step4
+    assert _checkpoint_place("/elsewhere/study/runs/mt_act/checkpoints/000004") != step4
+    header = {"checkpoint": str(here / "000004"), "seed": 0}
+    assert _same_header({**header, "checkpoint": "/old/runs/foam/checkpoints/000004"}, header)
+    assert not _same_header({**header, "checkpoint": "/old/runs/foam/checkpoints/000002"}, header)
+    assert not _same_header({**header, "seed": 1}, header) and not _same_header(None, header)
 
 
 def test_unknown_policies_and_another_study_in_the_same_folder_are_refused(smoke, tmp_path, capsys):

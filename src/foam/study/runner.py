@@ -29,7 +29,8 @@ comes; a rerun hands those to ``evaluate(done=...)``, which runs only the others
 merged results.json equals an uninterrupted run's (every rollout depends only on its task,
 seed and settings). The report is rebuilt at the end of
 every run. A kill at any point (even SIGKILL) loses at most the work since the last
-checkpoint or rollout.
+checkpoint or rollout. A folder may be moved or copied: results and partial files name their
+checkpoint by its place in the folder (``runs/<policy>/checkpoints/<step>``), so nothing reruns.
 
 One run at a time per folder: ``DIR/.lock`` is held with ``flock`` while a run works (the
 kernel releases it when the process dies, so a killed run never blocks the next).
@@ -255,6 +256,13 @@ def _select(study: Study, policies: Sequence[str] | None) -> list[str]:
 
 # --- stages -------------------------------------------------------------------------------------
 
+def _saved_step(checkpoint: Path) -> int | None:
+    """The step a checkpoint folder's training state records, None when it cannot be read."""
+    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+        return int(json.loads((checkpoint / "training_state" / "state.json").read_text())["step"])
+    return None
+
+
 def _trained_step(run_dir: Path) -> int | None:
     """The step of ``run_dir/checkpoints/last``, None when there is none."""
     last = run_dir / "checkpoints" / "last"
@@ -263,9 +271,7 @@ def _trained_step(run_dir: Path) -> int | None:
     elif last.is_dir():
         # A copy that followed the link (cp -r, shutil.copytree): the checkpoint's own state has
         # the step. Reading the name "last" as no step made the stage delete the run and retrain.
-        with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
-            return int(json.loads((last / "training_state" / "state.json").read_text())["step"])
-        return None
+        return _saved_step(last)
     elif last.is_file():
         name = last.read_text().strip()
     else:
@@ -383,6 +389,22 @@ class _Rollouts:
         return f"{self.stage} {self.name}"
 
 
+def _checkpoint_place(checkpoint: Any) -> list[Any]:
+    """Which checkpoint of the study folder a recorded path names, wherever the folder is now:
+    ``runs/<policy>/checkpoints/<step>``, a copied ``last`` folder read as its step. Comparing
+    absolute paths made every evaluation run again after the folder was moved or copied."""
+    path = Path(str(checkpoint))
+    step = int(path.name) if path.name.isdigit() else _saved_step(path)
+    return [*path.parts[-4:-1], path.name if step is None else step]
+
+
+def _same_header(recorded: Any, header: Mapping[str, Any]) -> bool:
+    if not isinstance(recorded, dict) or recorded.keys() != header.keys():
+        return False
+    return ({**recorded, "checkpoint": _checkpoint_place(recorded["checkpoint"])}
+            == {**header, "checkpoint": _checkpoint_place(header["checkpoint"])})
+
+
 def _eval_fingerprint(study: Study, job: _Rollouts) -> dict[str, Any]:
     """What the partial file's header must equal for its rollouts to be kept, as JSON reads
     it back (tuples become lists: compared unconverted, no header ever matched)."""
@@ -396,8 +418,9 @@ def _results_match(job: _Rollouts, study: Study) -> bool:
         config = json.loads((job.res_dir / RESULTS_FILE).read_text())["config"]
     except (OSError, ValueError, KeyError, TypeError):
         return False
-    return (config.get("checkpoint") == str(job.checkpoint) and config.get("tasks") == job.tasks
-            and config.get("trials") == job.trials and config.get("seed") == job.seed
+    return ("checkpoint" in config
+            and _checkpoint_place(config["checkpoint"]) == _checkpoint_place(job.checkpoint)
+            and config.get("tasks") == job.tasks and config.get("trials") == job.trials and config.get("seed") == job.seed
             and config.get("max_steps") == study.eval.max_steps)
 
 
@@ -418,7 +441,7 @@ def _rollouts(study: Study, job: _Rollouts, timings: _Timings, run: StudyRun) ->
     header = _eval_fingerprint(study, job)
     lines = _jsonl(partial)
     done = [line["record"] for line in lines[1:] if "record" in line]
-    if lines and lines[0].get("header") != header:
+    if lines and not _same_header(lines[0].get("header"), header):
         _say(f"[{job.label}] {partial} is from other settings: starting the evaluation over")
         done = []
     # Rewritten whole, so a line torn by a kill never runs into the next record.
