@@ -305,9 +305,9 @@ def test_killed_mid_train_and_mid_eval_then_rerun_gives_the_same_report(smoke, t
 
 
 def test_one_run_per_folder_and_status_says_it_runs(smoke):
-    from foam.study.runner import _lock
+    from foam.study.folder import lock
 
-    with _lock(smoke):  # as a run in another process holds it
+    with lock(smoke):  # as a run in another process holds it
         assert study_status(smoke)["state"] == "running"
         with pytest.raises(StudyError, match="in use by another `foam study run`"):
             run_study(SMOKE, smoke)
@@ -323,10 +323,10 @@ def test_record_only_records_the_episodes_and_trains_nothing(tmp_path, capsys):
     assert not any(entry["evaluated"] for entry in report["policies"].values())
     assert "record" in json.loads((out / "timings.json").read_text())
     # A later `--policies foam` run, as status sees it from another shell: MT-ACT is not its work.
-    from foam.study.runner import RUN_STATE_FILE, _lock
+    from foam.study.folder import RUN_STATE_FILE, lock
 
     (out / RUN_STATE_FILE).write_text(json.dumps({"pid": 1, "policies": ["foam"], "stage": "train foam"}))
-    with _lock(out):
+    with lock(out):
         stages = {s["stage"]: s for s in study_status(out)["stages"]}
     assert stages["record"]["state"] == "done" and stages["train foam"]["state"] == "running"
     assert stages["eval foam"]["state"] == "waiting"
@@ -342,11 +342,11 @@ def test_record_only_records_the_episodes_and_trains_nothing(tmp_path, capsys):
 
 
 def test_a_torn_last_line_of_the_partial_file_is_dropped(tmp_path):
-    from foam.study.runner import _jsonl
+    from foam.study.folder import read_jsonl
 
     path = tmp_path / "p.jsonl"
     path.write_text('{"header": {}}\n{"record": {"seed": 1}}\n{"record": {"se')
-    assert _jsonl(path) == [{"header": {}}, {"record": {"seed": 1}}]
+    assert read_jsonl(path) == [{"header": {}}, {"record": {"seed": 1}}]
 
 
 # --- paired statistics --------------------------------------------------------------------------
@@ -633,7 +633,7 @@ def test_committed_studies_are_found():
 
 def test_kept_steps_are_the_candidates_training_leaves():
     from foam.study.config import TrainSpec
-    from foam.study.runner import kept_steps
+    from foam.study.folder import kept_steps
 
     def kept(steps, save_every, keep_last):
         return kept_steps(TrainSpec(preset="cpu", steps=steps, batch_size=2, save_every=save_every,

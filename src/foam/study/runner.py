@@ -1,23 +1,6 @@
 """Run a study (record -> train -> evaluate -> report), resumably; report its status.
 
-The study folder ``DIR``::
-
-    DIR/study.toml                 the study file, copied at the first run (with the studies
-                                   it extends merged in, so the folder needs no other file);
-                                   later runs must agree
-    DIR/data/                      the recorded episodes (``foam record``)
-    DIR/runs/<policy>/             each policy's training folder (``foam train --out``)
-    DIR/results/<policy>/          its evaluation (``foam eval --out``: results.json, .md, .png,
-                                   videos/) and training.json (the training log, summarised)
-    DIR/results/<policy>/episodes.partial.jsonl
-                                   finished rollouts of an evaluation that was interrupted
-    DIR/results/<policy>/select/<step>/, selection.json
-                                   with [select]: each kept checkpoint's validation rollouts,
-                                   and which checkpoint was evaluated
-    DIR/timings.json               wall time of each stage, summed over runs; the machine;
-                                   each policy's median training step (host load shows there)
-    DIR/run.json                   what the latest run is doing (read by ``foam study status``)
-    DIR/report.json, report.md, report.png
+The study folder's layout: :mod:`foam.study.folder`.
 
 Stages. Recording is skipped for episode files already there (each is renamed into place only
 when whole). Then each policy in turn is trained and evaluated, so a run that is cut off
@@ -27,62 +10,50 @@ training kept is then evaluated on validation seeds and the best one (not the la
 test seeds. Each evaluation writes each finished rollout to ``episodes.partial.jsonl`` as it
 comes; a rerun hands those to ``evaluate(done=...)``, which runs only the others, so the
 merged results.json equals an uninterrupted run's (every rollout depends only on its task,
-seed and settings). The report is rebuilt at the end of
-every run. A kill at any point (even SIGKILL) loses at most the work since the last
+seed and settings). The report is rebuilt at the end of every run. A kill at any point (even SIGKILL) loses at most the work since the last
 checkpoint or rollout. A folder may be moved or copied: results and partial files name their
 checkpoint by its place in the folder (``runs/<policy>/checkpoints/<step>``), so nothing reruns.
-
-One run at a time per folder: ``DIR/.lock`` is held with ``flock`` while a run works (the
-kernel releases it when the process dies, so a killed run never blocks the next).
 """
 
 from __future__ import annotations
 
-import contextlib
-import fcntl
 import json
 import os
 import shutil
-import statistics
 import sys
 import time
-import tomllib
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import tomli_w
-
-from foam.errors import reading
-from foam.files import process_temp_path
-from foam.machine import describe as machine_description
-from foam.study.config import EXTENDS, RUN_CONTROL, Study, TrainSpec, load_study, study_document
-from foam.study.report import (
-    RESULTS_DIR,
-    RESULTS_FILE,
-    SELECTION_FILE,
-    STUDY_FILE,
-    TIMINGS_FILE,
-    TRAINING_FILE,
-    Report,
-    write_report,
+from foam.study.config import RUN_CONTROL, Study, load_study
+from foam.study.folder import (
+    DATA_DIR,
+    PARTIAL_FILE,
+    RUN_STATE_FILE,
+    RUNS_DIR,
+    SELECT_DIR,
+    StudyError,
+    Timings,
+    adopt_study,
+    kept_steps,
+    lock,
+    read_json,
+    read_jsonl,
+    saved_step,
+    study_in,
+    trained_step,
+    write_json,
 )
+from foam.study.report import RESULTS_DIR, RESULTS_FILE, SELECTION_FILE, TIMINGS_FILE, TRAINING_FILE, Report, \
+    write_report
 
-__all__ = ["StudyError", "StudyRun", "choose_checkpoint", "kept_steps", "rebuild_report", "run_study"]
+__all__ = ["StudyRun", "choose_checkpoint", "rebuild_report", "run_study"]
 
-DATA_DIR, RUNS_DIR = "data", "runs"
-PARTIAL_FILE = "episodes.partial.jsonl"
-SELECT_DIR = "select"  # results/<policy>/select/<step>/: each candidate's validation rollouts
-RUN_STATE_FILE = "run.json"
-LOCK_FILE = ".lock"
 # train_log.jsonl fields that measure the machine, not the training: kept out of training.json
 # so a resumed study reports the same as an uninterrupted one (timings.json has the times).
 _TIMING_FIELDS = ("samples_per_s", "data_time_fraction", "step_time_s")
-
-
-class StudyError(ValueError):
-    """A study folder that cannot be run as asked: one line naming the problem and the fix."""
 
 
 @dataclass
@@ -108,142 +79,6 @@ def _say(text: str) -> None:
     print(text, file=sys.stderr, flush=True)
 
 
-# --- small files ------------------------------------------------------------------------------
-
-def _write_json(path: Path, obj: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temp = process_temp_path(path)
-    temp.write_text(json.dumps(obj, indent=2) + "\n", encoding="utf-8")
-    os.replace(temp, path)
-
-
-def _read_json(path: Path, fix: str) -> Any:
-    with reading(path, fix):
-        return json.loads(path.read_text(encoding="utf-8"))
-
-
-def _jsonl(path: Path) -> list[dict[str, Any]]:
-    """The whole lines of a JSON-lines file; a line torn by a kill is dropped."""
-    if not path.is_file():
-        return []
-    records = []
-    for line in path.read_text(encoding="utf-8", errors="replace").splitlines(keepends=True):
-        if not line.endswith("\n"):
-            break  # the writer was killed mid-line
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if isinstance(record, dict):
-            records.append(record)
-    return records
-
-
-class _Timings:
-    """timings.json: seconds per stage, summed over runs (an interrupted run's part counts)."""
-
-    def __init__(self, out: Path):
-        self.path = out / TIMINGS_FILE
-        self.data: dict[str, Any] = {}
-        if self.path.is_file():
-            with contextlib.suppress(OSError, ValueError):
-                self.data = json.loads(self.path.read_text())
-        self.data.setdefault("train", {})
-        self.data.setdefault("eval", {})
-
-    @contextlib.contextmanager
-    def stage(self, stage: str, name: str | None = None) -> Iterator[None]:
-        started = time.perf_counter()
-        try:
-            yield
-        finally:
-            seconds = time.perf_counter() - started
-            if name is None:
-                self.data[stage] = self.data.get(stage, 0.0) + seconds
-            else:
-                named = self.data.setdefault(stage, {})
-                named[name] = named.get(name, 0.0) + seconds
-            # A study run one policy per call may span machines: each stage keeps its own.
-            machine = machine_description()
-            self.data["machine"] = machine
-            self.data.setdefault("machines", {})[stage if name is None else f"{stage} {name}"] = machine
-            _write_json(self.path, self.data)
-
-    def note_step_time(self, name: str, run_dir: Path) -> None:
-        """The median training step of ``name``'s whole log: wall times of one configuration on
-        the same CPU model still vary between sessions (host load), and the step time shows it."""
-        times = [r["step_time_s"] for r in _jsonl(run_dir / "train_log.jsonl") if "step_time_s" in r]
-        if times:
-            self.data.setdefault("train_step_s", {})[name] = statistics.median(times)
-            _write_json(self.path, self.data)
-
-
-@contextlib.contextmanager
-def _lock(out: Path) -> Iterator[None]:
-    handle = (out / LOCK_FILE).open("a+")
-    try:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            state = _run_state(out)
-            raise StudyError(f"{out} is in use by another `foam study run` (pid {state.get('pid', '?')}); "
-                             "wait for it (`foam study status DIR`) or stop it first") from None
-        yield
-    finally:
-        handle.close()  # releases the lock
-
-
-def _lock_held(out: Path) -> bool:
-    path = out / LOCK_FILE
-    if not path.exists():
-        return False
-    with path.open("a+") as handle:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            return True
-        fcntl.flock(handle, fcntl.LOCK_UN)
-        return False
-
-
-def _run_state(out: Path) -> dict[str, Any]:
-    path = out / RUN_STATE_FILE
-    with contextlib.suppress(OSError, ValueError):
-        return dict(json.loads(path.read_text()))
-    return {}
-
-
-# --- the folder's study file --------------------------------------------------------------------
-
-def _adopt_study(study_path: Path, study: Study, out: Path) -> None:
-    """Copy the study file into ``out``, or check it agrees with the one a first run copied."""
-    copy = out / STUDY_FILE
-    text = _self_contained_text(study_path)
-    if copy.exists():
-        if copy.resolve() == study_path.resolve():
-            return
-        earlier = load_study(copy)
-        differences = study.differences(earlier)
-        if differences:
-            raise StudyError(f"{out} was started from another study ({'; '.join(differences)}); "
-                             f"run the study in {copy} again, or choose another --out")
-        if copy.read_text(encoding="utf-8") == text:
-            return
-    temp = copy.with_name(f".{copy.name}.tmp")
-    temp.write_text(text, encoding="utf-8")
-    os.replace(temp, copy)
-
-
-def _self_contained_text(study_path: Path) -> str:
-    """The study file as written, or, when it extends another, its merged document: a folder's
-    copy must rebuild its report without the studies/ tree it came from."""
-    text = study_path.read_text(encoding="utf-8")
-    if EXTENDS not in tomllib.loads(text).get("study", {}):
-        return text
-    return (f"# {study_path.name} with the studies it extends merged in, written by `foam study run`;\n"
-            f"# edit {study_path.name}, not this copy.\n\n" + tomli_w.dumps(study_document(study_path)))
-
-
 def _select(study: Study, policies: Sequence[str] | None) -> list[str]:
     if not policies:
         return study.names
@@ -256,30 +91,7 @@ def _select(study: Study, policies: Sequence[str] | None) -> list[str]:
 
 # --- stages -------------------------------------------------------------------------------------
 
-def _saved_step(checkpoint: Path) -> int | None:
-    """The step a checkpoint folder's training state records, None when it cannot be read."""
-    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
-        return int(json.loads((checkpoint / "training_state" / "state.json").read_text())["step"])
-    return None
-
-
-def _trained_step(run_dir: Path) -> int | None:
-    """The step of ``run_dir/checkpoints/last``, None when there is none."""
-    last = run_dir / "checkpoints" / "last"
-    if last.is_symlink():
-        name = Path(os.readlink(last)).name
-    elif last.is_dir():
-        # A copy that followed the link (cp -r, shutil.copytree): the checkpoint's own state has
-        # the step. Reading the name "last" as no step made the stage delete the run and retrain.
-        return _saved_step(last)
-    elif last.is_file():
-        name = last.read_text().strip()
-    else:
-        return None
-    return int(name) if name.isdigit() else None
-
-
-def _record_stage(study: Study, out: Path, timings: _Timings, run: StudyRun) -> None:
+def _record_stage(study: Study, out: Path, timings: Timings, run: StudyRun) -> None:
     from foam.data.record import episode_path
     from foam.sim.registry import select_tasks
 
@@ -303,11 +115,11 @@ def _record_stage(study: Study, out: Path, timings: _Timings, run: StudyRun) -> 
     run.done.append("record")
 
 
-def _train_stage(study: Study, name: str, out: Path, timings: _Timings, run: StudyRun,
+def _train_stage(study: Study, name: str, out: Path, timings: Timings, run: StudyRun,
                  instruction_table: Any) -> None:
     spec, budget = study.policy(name), study.train
     run_dir = out / RUNS_DIR / name
-    step = _trained_step(run_dir)
+    step = trained_step(run_dir)
     summary_path = out / RESULTS_DIR / name / TRAINING_FILE
     if step is not None and step > budget.steps:
         raise StudyError(f"{run_dir} is at step {step}, past the study's {budget.steps} steps; "
@@ -334,11 +146,11 @@ def _train_stage(study: Study, name: str, out: Path, timings: _Timings, run: Stu
         timings.note_step_time(name, run_dir)
         run.done.append(f"train {name}")
     if step != budget.steps or not summary_path.is_file():
-        _write_json(summary_path, training_summary(run_dir, budget.steps, budget.batch_size))
+        write_json(summary_path, training_summary(run_dir, budget.steps, budget.batch_size))
 
 
 def _drop_frame_cache_once_all_trained(study: Study, out: Path) -> None:
-    if any(_trained_step(out / RUNS_DIR / name) != study.train.steps for name in study.names):
+    if any(trained_step(out / RUNS_DIR / name) != study.train.steps for name in study.names):
         return
     from foam.data.episode import frame_cache_files
 
@@ -356,7 +168,7 @@ def training_summary(run_dir: Path, steps: int, batch_size: int) -> dict[str, An
     ``last_tenth_change`` is the mean loss over the last tenth of the logged steps relative to
     the tenth before it (-0.01: still falling 1% per tenth of the run).
     """
-    log = [{k: v for k, v in r.items() if k not in _TIMING_FIELDS} for r in _jsonl(run_dir / "train_log.jsonl")]
+    log = [{k: v for k, v in r.items() if k not in _TIMING_FIELDS} for r in read_jsonl(run_dir / "train_log.jsonl")]
     log = [r for r in log if r.get("step", steps + 1) <= steps]
     final = {k: v for k, v in log[-1].items() if k not in ("step", "epoch") and not k.startswith("val_")} if log else {}
     with_val = [r for r in log if "val_loss" in r]
@@ -394,7 +206,7 @@ def _checkpoint_place(checkpoint: Any) -> list[Any]:
     ``runs/<policy>/checkpoints/<step>``, a copied ``last`` folder read as its step. Comparing
     absolute paths made every evaluation run again after the folder was moved or copied."""
     path = Path(str(checkpoint))
-    step = int(path.name) if path.name.isdigit() else _saved_step(path)
+    step = int(path.name) if path.name.isdigit() else saved_step(path)
     return [*path.parts[-4:-1], path.name if step is None else step]
 
 
@@ -424,7 +236,7 @@ def _results_match(job: _Rollouts, study: Study) -> bool:
             and config.get("max_steps") == study.eval.max_steps)
 
 
-def _rollouts(study: Study, job: _Rollouts, timings: _Timings, run: StudyRun) -> None:
+def _rollouts(study: Study, job: _Rollouts, timings: Timings, run: StudyRun) -> None:
     """Evaluate ``job`` into its folder, or finish an interrupted evaluation of it."""
     res_dir = job.res_dir
     if _results_match(job, study):
@@ -439,7 +251,7 @@ def _rollouts(study: Study, job: _Rollouts, timings: _Timings, run: StudyRun) ->
     e = study.eval
     partial = res_dir / PARTIAL_FILE
     header = _eval_fingerprint(study, job)
-    lines = _jsonl(partial)
+    lines = read_jsonl(partial)
     done = [line["record"] for line in lines[1:] if "record" in line]
     if lines and not _same_header(lines[0].get("header"), header):
         _say(f"[{job.label}] {partial} is from other settings: starting the evaluation over")
@@ -470,13 +282,6 @@ def _rollouts(study: Study, job: _Rollouts, timings: _Timings, run: StudyRun) ->
     run.done.append(job.label)
 
 
-def kept_steps(train: TrainSpec) -> list[int]:
-    """The checkpoint steps a finished training run keeps (every save_every, the last step,
-    the newest keep_last of them): the candidates of checkpoint selection."""
-    saved = sorted({*range(train.save_every, train.steps + 1, train.save_every), train.steps})
-    return saved[-train.keep_last:]
-
-
 def _candidates(study: Study, run_dir: Path) -> list[Path]:
     """The step checkpoints a finished training run kept, oldest first."""
     folders = [run_dir / "checkpoints" / f"{step:06d}" for step in kept_steps(study.train)]
@@ -494,7 +299,7 @@ def choose_checkpoint(candidates: Sequence[Mapping[str, Any]]) -> Mapping[str, A
     return max(candidates, key=lambda c: (c["successes"], c["step"]))
 
 
-def _select_stage(study: Study, name: str, out: Path, timings: _Timings, run: StudyRun) -> Path:
+def _select_stage(study: Study, name: str, out: Path, timings: Timings, run: StudyRun) -> Path:
     """Evaluate every kept checkpoint on the validation seeds; the chosen one's folder."""
     from foam.sim.registry import select_tasks
 
@@ -510,7 +315,7 @@ def _select_stage(study: Study, name: str, out: Path, timings: _Timings, run: St
         rows.append({"step": int(checkpoint.name), "checkpoint": str(checkpoint),
                      "successes": overall["successes"], "rollouts": overall["trials"]})
     chosen = choose_checkpoint(rows)
-    _write_json(res_dir / SELECTION_FILE, {
+    write_json(res_dir / SELECTION_FILE, {
         "rule": "most successes on the validation seeds; ties go to the later step",
         "tasks": tasks, "trials": s.trials, "seed": s.seed, "candidates": rows, "chosen": chosen["step"]})
     _say(f"[select {name}] step {chosen['step']}: " + ", ".join(
@@ -518,7 +323,7 @@ def _select_stage(study: Study, name: str, out: Path, timings: _Timings, run: St
     return Path(chosen["checkpoint"])
 
 
-def _eval_stage(study: Study, name: str, out: Path, timings: _Timings, run: StudyRun,
+def _eval_stage(study: Study, name: str, out: Path, timings: Timings, run: StudyRun,
                 checkpoint: Path | None = None) -> None:
     from foam.evaluate import resolve_checkpoint
     from foam.sim.registry import select_tasks
@@ -549,13 +354,13 @@ def run_study(study_path: str | Path, out: str | Path, policies: Sequence[str] |
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     run = StudyRun(out=out)
-    with _lock(out):
-        _adopt_study(study_path, study, out)
-        timings = _Timings(out)
+    with lock(out):
+        adopt_study(study_path, study, out)
+        timings = Timings(out)
         state = {"pid": os.getpid(), "started": time.time(), "policies": names, "finished": False}
 
         def stage(label: str) -> None:
-            _write_json(out / RUN_STATE_FILE, {**state, "stage": label, "stage_started": time.time()})
+            write_json(out / RUN_STATE_FILE, {**state, "stage": label, "stage_started": time.time()})
 
         stage("record")
         _record_stage(study, out, timings, run)
@@ -578,18 +383,11 @@ def run_study(study_path: str | Path, out: str | Path, policies: Sequence[str] |
     return run
 
 
-def study_in(out: Path) -> Study:
-    if not (out / STUDY_FILE).is_file():
-        raise StudyError(f"{out} is not a study folder (it has no {STUDY_FILE}); "
-                         "give the folder a `foam study run ... --out DIR` wrote")
-    return load_study(out / STUDY_FILE)
-
-
 def rebuild_report(out: str | Path) -> Report:
     """Rebuild report.json/md/png from the study folder alone (its study.toml and results)."""
     out = Path(out)
     study = study_in(out)
     timings = {}
     if (out / TIMINGS_FILE).is_file():
-        timings = _read_json(out / TIMINGS_FILE, "delete it (it only holds wall times) and rebuild")
+        timings = read_json(out / TIMINGS_FILE, "delete it (it only holds wall times) and rebuild")
     return write_report(out, study, timings)

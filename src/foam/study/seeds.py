@@ -47,7 +47,7 @@ class PooledReport(Report):
 
 
 def _studies(dirs: Sequence[Path]) -> list[Study]:
-    from foam.study.runner import study_in
+    from foam.study.folder import study_in
 
     if len(dirs) < 2:
         raise ValueError(f"got {len(dirs)} study folder(s); pool at least two runs of one study")

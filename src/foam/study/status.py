@@ -11,18 +11,18 @@ from typing import Any
 
 from foam.data.episode import CACHE_DIRNAME, frame_cache_files
 from foam.study.report import RESULTS_DIR, RESULTS_FILE, SELECTION_FILE, TIMINGS_FILE, TRAINING_FILE
-from foam.study.runner import (
+from foam.study.folder import (
     DATA_DIR,
     PARTIAL_FILE,
     RUNS_DIR,
     SELECT_DIR,
-    _jsonl,
-    _lock_held,
-    _run_state,
-    _Timings,
-    _trained_step,
+    Timings,
     kept_steps,
+    lock_held,
+    read_jsonl,
+    run_state,
     study_in,
+    trained_step,
 )
 
 __all__ = ["format_status", "study_status"]
@@ -42,7 +42,7 @@ def _rollouts_done(folder: Path, total: int) -> tuple[int, list[float]]:
     partial file's stamps; none once results.json is whole)."""
     if (folder / RESULTS_FILE).is_file() and not (folder / PARTIAL_FILE).exists():
         return total, []
-    lines = [line for line in _jsonl(folder / PARTIAL_FILE) if "record" in line]
+    lines = [line for line in read_jsonl(folder / PARTIAL_FILE) if "record" in line]
     return len(lines), [line["t"] for line in lines if "t" in line]
 
 
@@ -73,9 +73,9 @@ def study_status(out: str | Path) -> dict[str, Any]:
 
     out = Path(out)
     study = study_in(out)
-    running = _lock_held(out)
-    state = _run_state(out)
-    timings = _Timings(out).data if (out / TIMINGS_FILE).is_file() else {"train": {}, "eval": {}}
+    running = lock_held(out)
+    state = run_state(out)
+    timings = Timings(out).data if (out / TIMINGS_FILE).is_file() else {"train": {}, "eval": {}}
     if running:
         overall = "running"
     elif state.get("finished"):
@@ -106,8 +106,8 @@ def study_status(out: str | Path) -> dict[str, Any]:
     trained_elsewhere = set()
     for spec in study.policies:
         run_dir = out / RUNS_DIR / spec.name
-        log = _jsonl(run_dir / "train_log.jsonl")
-        step = _trained_step(run_dir) or 0
+        log = read_jsonl(run_dir / "train_log.jsonl")
+        step = trained_step(run_dir) or 0
         if not step and _trained_to(out / RESULTS_DIR / spec.name / TRAINING_FILE) >= study.train.steps:
             # A folder of committed results: training.json says the run finished, elsewhere.
             step = study.train.steps
