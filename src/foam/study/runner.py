@@ -10,9 +10,10 @@ training kept is then evaluated on validation seeds and the best one (not the la
 test seeds. Each evaluation writes each finished rollout to ``episodes.partial.jsonl`` as it
 comes; a rerun hands those to ``evaluate(done=...)``, which runs only the others, so the
 merged results.json equals an uninterrupted run's (every rollout depends only on its task,
-seed and settings). The report is rebuilt at the end of every run. A kill at any point (even SIGKILL) loses at most the work since the last
-checkpoint or rollout. A folder may be moved or copied: results and partial files name their
-checkpoint by its place in the folder (``runs/<policy>/checkpoints/<step>``), so nothing reruns.
+seed and settings). The report is rebuilt at the end of every run. A kill at any point (even
+SIGKILL) loses at most the work since the last checkpoint or rollout. A folder may be moved or
+copied: results and partial files name their checkpoint by its place in the folder
+(``runs/<policy>/checkpoints/<step>``), so nothing reruns.
 """
 
 from __future__ import annotations
@@ -232,7 +233,8 @@ def _results_match(job: _Rollouts, study: Study) -> bool:
         return False
     return ("checkpoint" in config
             and _checkpoint_place(config["checkpoint"]) == _checkpoint_place(job.checkpoint)
-            and config.get("tasks") == job.tasks and config.get("trials") == job.trials and config.get("seed") == job.seed
+            and config.get("tasks") == job.tasks and config.get("trials") == job.trials
+            and config.get("seed") == job.seed
             and config.get("max_steps") == study.eval.max_steps)
 
 
