@@ -266,6 +266,13 @@ def cmd_study_pool(args: argparse.Namespace) -> None:
     print(json.dumps(report.report) if args.json else report.summary())
 
 
+def cmd_study_combine(args: argparse.Namespace) -> None:
+    from foam.study.combine import write_combined_report
+
+    report = write_combined_report(args.dirs, args.out)
+    print(json.dumps(report.report) if args.json else report.summary())
+
+
 def cmd_demo(args: argparse.Namespace) -> None:
     from foam.demo import run_demo
 
@@ -469,6 +476,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="a new folder for the pooled report.md/json/png")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_study_pool)
+    p = study.add_parser("combine", help="join studies that differ only in their tasks into one Table I "
+                                         "(e.g. every scenario group at the CPU recipe)")
+    p.add_argument("dirs", nargs="+", help="two or more study folders of disjoint tasks")
+    p.add_argument("--out", required=True, help="a new folder for the combined report.md/json/png")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_study_combine)
 
     from foam.cli_imagine import add_imagine_parser
 

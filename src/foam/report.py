@@ -39,6 +39,7 @@ __all__ = [
     "build_results",
     "category_table",
     "plot_category_bars",
+    "results_from_tasks",
     "results_markdown",
     "run_label",
     "validate_results",
@@ -182,6 +183,13 @@ def build_results(
             "ci95": list(wilson_interval(successes, len(runs))),
             "episodes": runs,
         }
+    return results_from_tasks(tasks, config)
+
+
+def results_from_tasks(tasks: Mapping[str, Mapping[str, Any]], config: Mapping[str, Any]) -> dict[str, Any]:
+    """The results object of per-task entries (as in a results.json's ``tasks``): its category
+    and overall summaries computed from them, ``config`` stored as plain JSON."""
+    tasks = dict(tasks)
     return {
         "tasks": tasks,
         "categories": _group_summaries(tasks, {c: (c,) for c in CATEGORIES}),

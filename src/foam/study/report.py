@@ -19,7 +19,7 @@ from typing import Any
 
 from foam.errors import InputFileError, reading
 from foam.report import CATEGORIES, SEEN_CATEGORIES, _atomic_write, category_table, validate_results
-from foam.study.config import Study
+from foam.study.config import PolicySpec, Study
 from foam.study.paired import TEST_NAME, TEST_WHY, paired_counts, pooled
 
 __all__ = ["REPORT_JSON", "REPORT_MD", "REPORT_PNG", "Report", "build_report", "write_report"]
@@ -115,12 +115,7 @@ def build_report(out: str | Path, study: Study, timings: Mapping[str, Any] | Non
     results = {spec.name: load_results(out, spec.name) for spec in study.policies}
     policies: dict[str, Any] = {}
     for spec in study.policies:
-        entry: dict[str, Any] = {"policy": spec.policy, "preset": spec.preset, "set": spec.overrides,
-                                 "evaluated": results[spec.name] is not None}
-        if results[spec.name] is not None:
-            r = results[spec.name]
-            entry.update(step=r["config"].get("step"), categories=r["categories"], overall=r["overall"],
-                         tasks=_task_table(r))
+        entry = policy_entry(spec, results[spec.name])
         training = out / RESULTS_DIR / spec.name / TRAINING_FILE
         entry["training"] = _training_summary(_read_json(training)) if training.is_file() else None
         selection = out / RESULTS_DIR / spec.name / SELECTION_FILE
@@ -130,7 +125,23 @@ def build_report(out: str | Path, study: Study, timings: Mapping[str, Any] | Non
             entry["selection"]["candidates"] = [{k: c[k] for k in ("step", "successes", "rollouts")}
                                                 for c in chosen.get("candidates", [])]
         policies[spec.name] = entry
+    return report_object(study, policies, results, timings)
 
+
+def policy_entry(spec: PolicySpec, results: Mapping[str, Any] | None) -> dict[str, Any]:
+    """A policy's entry in the report: what it is and, once evaluated, its tables."""
+    entry: dict[str, Any] = {"policy": spec.policy, "preset": spec.preset, "set": spec.overrides,
+                             "evaluated": results is not None}
+    if results is not None:
+        entry.update(step=results["config"].get("step"), categories=results["categories"],
+                     overall=results["overall"], tasks=_task_table(results))
+    return entry
+
+
+def report_object(study: Study, policies: Mapping[str, Any], results: Mapping[str, Mapping[str, Any] | None],
+                  timings: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The report of ``study`` from its policies' entries and ``results`` (policy name ->
+    results, None when not evaluated): the reference's paired comparisons and the claims."""
     reference = results[study.reference]
     comparisons = {}
     if reference is not None:
@@ -152,7 +163,7 @@ def build_report(out: str | Path, study: Study, timings: Mapping[str, Any] | Non
         "study": study.to_dict(),
         "budget": {"steps": study.train.steps, "batch_size": study.train.batch_size,
                    "samples": study.train.steps * study.train.batch_size},
-        "policies": policies,
+        "policies": dict(policies),
         "not_evaluated": [name for name, r in results.items() if r is None],
         "paired": {"reference": study.reference, "test": TEST_NAME, "why": TEST_WHY, "alpha": ALPHA,
                    "baselines": comparisons},
@@ -185,6 +196,7 @@ def report_markdown(report: Mapping[str, Any]) -> str:
     data, evaluation = study["data"], study["eval"]
     ref = report["paired"]["reference"]
     evaluated = {name: entry for name, entry in report["policies"].items() if entry["evaluated"]}
+    sources = report.get("sources")  # a combined report (foam.study.combine)
     lines = [
         f"# Study {study['name']}",
         "",
@@ -192,15 +204,28 @@ def report_markdown(report: Mapping[str, Any]) -> str:
         f"on {data['episodes']} expert episodes per task of {', '.join(data['tasks'])} recorded at "
         f"{data['size'][0]}×{data['size'][1]}; evaluated on {', '.join(evaluation['tasks'])}, "
         f"{evaluation['trials']} trials per task from the same initial states (goal {evaluation['goal']}, "
-        f"seed {evaluation['seed']}). The study file is `study.toml` in this folder.",
+        f"seed {evaluation['seed']})." + ("" if sources else " The study file is `study.toml` in this folder."),
         "",
+    ]
+    if sources:
+        lines += ["Combined from study folders that differ only in their tasks. Each row joins one run "
+                  "per folder, each trained on that folder's tasks only: specialists per group of "
+                  "scenarios, not one policy trained on every task.", ""]
+        lines += [f"- `{s['folder']}`: study {s['study']}, tasks {', '.join(s['tasks'])}; evaluated "
+                  f"{', '.join(s['evaluated']) or 'none'}" for s in sources]
+        lines.append("")
+    lines += [
         "## Table I: success by category",
         "",
         "Mean over the tasks of each column, with its 95% Wilson interval.",
         "",
     ]
     lines.append(category_table(evaluated).rstrip() if evaluated else "No policy evaluated yet.")
-    if report["not_evaluated"]:
+    if report.get("not_evaluated_in"):
+        lines += ["", "Not in the table (not evaluated in every folder): " + "; ".join(
+            f"{name} (not in {', '.join(f'`{f}`' for f in folders)})"
+            for name, folders in report["not_evaluated_in"].items()) + "."]
+    elif report["not_evaluated"]:
         lines += ["", f"Not evaluated yet: {', '.join(report['not_evaluated'])}."]
 
     tasks: dict[str, str] = {}
