@@ -163,6 +163,37 @@ def test_a_moved_or_linked_dataset_keeps_its_frame_cache_and_a_changed_one_does_
         make_dataset(linked_files)
 
 
+def test_every_split_of_a_folder_shares_one_frame_cache(
+    files: list[Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # As training builds them: each split over the folder's every episode, so a second
+    # --seed (another split) finds its frames cached instead of resizing the folder again.
+    train = make_dataset(files[:2], cache_files=files)
+    names = sorted(path.name for path in (files[0].parent / "cache").iterdir())
+    assert len(names) == 2 and train._cache.frames.shape[0] == sum(LENGTHS)
+
+    def no_decoding(*args: object, **kwargs: object):
+        raise AssertionError("frames were decoded again although cached")
+
+    with monkeypatch.context() as patch:
+        patch.setattr(dataset_module, "iter_frames", no_decoding)
+        val = make_dataset([files[2]], cache_files=files)
+        other_split = make_dataset([files[2], files[0]], cache_files=files)
+    assert sorted(path.name for path in (files[0].parent / "cache").iterdir()) == names
+    # The same samples as datasets that cache only their own episodes; goal_difference reads
+    # the episode's first frame, which checks the frame offsets once more.
+    for shared, episodes in ((train, files[:2]), (val, [files[2]]), (other_split, [files[2], files[0]])):
+        alone = make_dataset(episodes, cache_dir=tmp_path / f"alone{len(episodes)}{episodes[0].stem}")
+        for index in (0, len(alone) // 2, len(alone) - 1):
+            for key, value in alone[index].items():
+                torch.testing.assert_close(shared[index][key], value)
+    shared = make_dataset([files[1]], cache_files=files, goal_difference=True)
+    alone = make_dataset([files[1]], cache_dir=tmp_path / "alone_difference", goal_difference=True)
+    torch.testing.assert_close(shared[5]["goal_image"], alone[5]["goal_image"])
+    with pytest.raises(ValueError, match="ep2.hdf5 is not among cache_files"):
+        make_dataset([files[2]], cache_files=files[:2])
+
+
 def test_memory_mapped_and_pickled_datasets_give_the_same_samples(files: list[Path]) -> None:
     in_memory = make_dataset(files, in_memory=True)
     mapped = make_dataset(files, in_memory=False)

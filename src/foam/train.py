@@ -291,9 +291,10 @@ class _Run:
                            instruction_embeddings=self.instruction_table, cameras=features.cameras,
                            task_names=info.tasks, cache_dir=default_cache_dir(files),
                            crop=features.crop, start_tolerance=self.policy_config.start_tolerance,
-                           goal_source=goals, goal_difference=features.goal_difference)
+                           goal_source=goals, goal_difference=features.goal_difference, cache_files=files)
             self.train_set = EpisodeDataset(train_files, **options)
-            self.val_set = EpisodeDataset(val_files, **options) if val_files else None
+            # The val set reads a few fixed batches: a memory map of the shared cache, not a second copy.
+            self.val_set = EpisodeDataset(val_files, **options, in_memory=False) if val_files else None
 
     def _build_model(self) -> None:
         config, accelerator = self.config, self.accelerator

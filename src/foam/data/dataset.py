@@ -16,7 +16,8 @@ A sample (after default collate each value gains a leading batch dimension)::
     task_id                () int64, index into ``task_names``
 
 Decoding and resizing 480x640 frames is far slower than training on them, so frames are resized
-once per (episodes, cameras, size) into a uint8 ``.npy`` cache next to the data and served from
+once per (episodes, cameras, size) into a uint8 ``.npy`` cache next to the data (training caches
+the folder's every episode, so all splits and seeds share one) and served from
 memory (or a memory map when the cache is larger than half the free RAM). Evaluation must resize
 live frames with the same :func:`resize_frames` so the policy sees the same pixels.
 """
@@ -303,7 +304,9 @@ class EpisodeDataset(Dataset):
 
     ``task_names`` fixes the task ids; pass the same list to every dataset and to evaluation
     (default: the sorted task names found in ``files``). ``cache_dir`` defaults to
-    :func:`default_cache_dir`.
+    :func:`default_cache_dir`. ``cache_files`` (default ``files``) are the episodes the frame
+    cache holds, a superset of ``files``: training passes every episode of the folder to both
+    its train and val sets, so one cache serves every split (and every ``--seed``) of it.
     """
 
     def __init__(
@@ -321,6 +324,7 @@ class EpisodeDataset(Dataset):
         start_tolerance: float = 0.0,
         goal_source: GoalSource | None = None,
         goal_difference: bool = False,
+        cache_files: Sequence[str | Path] | None = None,
     ) -> None:
         if chunk_size < 1:
             raise ValueError(f"chunk_size is {chunk_size}, expected >= 1")
@@ -363,8 +367,19 @@ class EpisodeDataset(Dataset):
         self._embeddings = np.stack(
             [np.asarray(instruction_embeddings[e.instruction], dtype=np.float32) for e in self.episodes]
         )
+        cached = self.files if cache_files is None else [Path(path) for path in cache_files]
+        row = {path: index for index, path in enumerate(cached)}
+        outside = [path for path in self.files if path not in row]
+        if outside:
+            raise ValueError(f"{outside[0]} is not among cache_files; pass every episode of the dataset there")
+        cached_lengths = lengths if cache_files is None else np.array(
+            [episode.length for episode in map(read_info, cached)], dtype=np.int64)
+        cached_starts = np.concatenate([[0], np.cumsum(cached_lengths)[:-1]])
+        # Where each episode of this dataset sits in the cache: its goal row and first frame.
+        self._goal_rows = np.array([row[path] for path in self.files], dtype=np.int64)
+        self._frame_starts = cached_starts[self._goal_rows]
         self._cache = load_or_build_frame_cache(
-            self.files, self.cameras, self.image_size, cache_dir or default_cache_dir(self.files), in_memory,
+            cached, self.cameras, self.image_size, cache_dir or default_cache_dir(self.files), in_memory,
             self.crop, goal_source,
         )
 
@@ -384,12 +399,13 @@ class EpisodeDataset(Dataset):
         action = np.empty((self.chunk_size, self._actions.shape[1]), np.float32)
         action[:n_valid] = self._actions[first : first + n_valid]
         action[n_valid:] = self._actions[start + length - 1]
-        goal = _to_float_image(self._cache.goals[episode])
+        frame = int(self._frame_starts[episode])
+        goal = _to_float_image(self._cache.goals[self._goal_rows[episode]])
         if self.goal_difference:
-            first_frame = self._cache.frames[start, self.cameras.index(GOAL_CAMERA)]
+            first_frame = self._cache.frames[frame, self.cameras.index(GOAL_CAMERA)]
             goal = goal_difference(goal, _to_float_image(first_frame))
         return {
-            "images": _to_float_image(self._cache.frames[index]),
+            "images": _to_float_image(self._cache.frames[frame + step]),
             "qpos": torch.from_numpy(self._qpos[index].copy()),
             "goal_image": goal,
             "instruction_embedding": torch.from_numpy(self._embeddings[episode].copy()),
