@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -172,6 +173,18 @@ def test_step_in_backward_is_chosen_for_large_gradients_where_allowed():
     assert wants_step_in_backward(forced, small, processes=1)
     with pytest.raises(ValueError, match="step_in_backward=True cannot run on 2 processes"):
         wants_step_in_backward(forced, small, processes=2)
+
+
+def test_every_seed_and_split_trains_from_one_frame_cache(data_dir, tmp_path):
+    data = tmp_path / "data"
+    shutil.copytree(data_dir, data, ignore=shutil.ignore_patterns(".foam_cache"))
+    splits = []
+    for seed in (0, 1):
+        out = tmp_path / f"seed{seed}"
+        run(data, out, steps=2, save_every=2, eval_every=2, seed=seed)
+        splits.append(json.loads((out / "checkpoints" / "last" / "training_state" / "state.json").read_text())["split"])
+    assert splits[0] != splits[1]  # another seed, another split: it used to resize every frame again
+    assert len(list((data / ".foam_cache").glob("frames-*.npy"))) == 1
 
 
 def test_train_log_has_the_documented_fields(foam_run):
