@@ -30,7 +30,7 @@ from foam.report import _plain, results_from_tasks
 from foam.study.config import PolicySpec, Study
 from foam.study.folder import study_in
 from foam.study.report import RESULTS_DIR, RESULTS_FILE, STUDY_FILE, Report, load_results, plot_policies, \
-    policy_entry, report_markdown, report_object, write_report_files
+    derived_report_folder, policy_entry, report_markdown, report_object, write_report_files
 
 __all__ = ["combine_report", "write_combined_report"]
 
@@ -107,10 +107,7 @@ def combine_report(dirs: Sequence[str | Path]) -> dict[str, Any]:
 
 def write_combined_report(dirs: Sequence[str | Path], out: str | Path) -> Report:
     """Combine the study folders ``dirs`` and write report.json/md/png into ``out`` (not one of them)."""
-    out = Path(out)
-    if (out / STUDY_FILE).exists():
-        raise ValueError(f"{out} is a study folder (it has {STUDY_FILE}); its report is its own: "
-                         "write the combined report into a new folder")
+    out = derived_report_folder(out, "combined")
     report = combine_report(dirs)
     out.mkdir(parents=True, exist_ok=True)
     return Report(report, *write_report_files(out, report, report_markdown(report), plot_policies))

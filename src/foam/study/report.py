@@ -408,6 +408,16 @@ def write_report_files(out: Path, report: Mapping[str, Any], markdown: str,
     return json_path, md_path, png
 
 
+def derived_report_folder(out: str | Path, kind: str) -> Path:
+    """``out`` as the folder of a report built from study folders (pooled, combined): never a
+    study folder, whose report is its own and would be overwritten."""
+    out = Path(out)
+    if (out / STUDY_FILE).exists():
+        raise ValueError(f"{out} is a study folder (it has {STUDY_FILE}); its report is its own: "
+                         f"write the {kind} report into a new folder")
+    return out
+
+
 def write_report(out: str | Path, study: Study, timings: Mapping[str, Any] | None = None) -> Report:
     """Build the report of ``out`` and write report.json, report.md and report.png atomically."""
     out = Path(out)

@@ -28,7 +28,7 @@ from foam.report import SEEN_CATEGORIES, _plain
 from foam.study.config import Study
 from foam.study.paired import TEST_NAME, pooled
 from foam.study.report import _GROUPS, ALPHA, CLAIMS, STUDY_FILE, Report, _comparison, _p, _pct, _verdict, \
-    bar_axes, load_results, save_bars, write_report_files
+    bar_axes, derived_report_folder, load_results, save_bars, write_report_files
 
 __all__ = ["PooledReport", "pool_report", "write_pooled_report"]
 
@@ -213,10 +213,7 @@ def plot_pooled(report: Mapping[str, Any], path: Path) -> Path | None:
 
 def write_pooled_report(dirs: Sequence[str | Path], out: str | Path) -> PooledReport:
     """Pool the study folders ``dirs`` and write report.json/md/png into ``out`` (not one of them)."""
-    out = Path(out)
-    if (out / STUDY_FILE).exists():
-        raise ValueError(f"{out} is a study folder (it has {STUDY_FILE}); its report is its own: "
-                         "write the pooled report into a new folder")
+    out = derived_report_folder(out, "pooled")
     report = pool_report(dirs)
     out.mkdir(parents=True, exist_ok=True)
     return PooledReport(report, *write_report_files(out, report, pooled_markdown(report), plot_pooled))
