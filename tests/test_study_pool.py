@@ -93,3 +93,18 @@ def test_pooling_refuses_runs_that_differ_in_more_than_the_seed(runs, tmp_path, 
     assert main(["study", "pool", str(runs[0]), str(other), "--out", str(tmp_path / "x")]) == 2
     error = capsys.readouterr().err.strip()
     assert len(error.splitlines()) == 1 and "differ in [train] seed" in error and not (tmp_path / "x").exists()
+
+
+REPO = SMOKE.parents[1]
+POOLED = sorted(path.parent for path in (REPO / "docs" / "results").glob("*/report.json")
+                if "seeds" in json.loads(path.read_text()))
+
+
+@pytest.mark.parametrize("folder", POOLED, ids=[path.name for path in POOLED])
+def test_a_committed_pooled_report_is_what_its_folders_pool_to(folder):
+    committed = json.loads((folder / "report.json").read_text())
+    assert pool_report([REPO / path for path in committed["folders"]]) | {"folders": committed["folders"]} == committed
+
+
+def test_committed_pooled_reports_are_found():
+    assert "study_cpu_goal_pooled" in {path.name for path in POOLED}
