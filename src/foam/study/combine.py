@@ -75,9 +75,9 @@ def _merged(name: str, parts: Sequence[tuple[Path, Mapping[str, Any]]]) -> dict[
                                      f"evaluates {task}, as {where[task] / RESULTS_DIR / name / RESULTS_FILE} does",
                                      "combine studies of disjoint tasks")
             tasks[task], where[task] = entry, folder
-    steps = sorted({results["config"].get("step") for _, results in parts}, key=str)
+    steps = {results["config"].get("step") for _, results in parts}
     return results_from_tasks(tasks, {"policy": parts[0][1]["config"].get("policy"),
-                                      "step": steps[0] if len(steps) == 1 else None,
+                                      "step": steps.pop() if len(steps) == 1 else None,  # None: they differ
                                       "combined_from": [str(folder) for folder, _ in parts]})
 
 
