@@ -372,8 +372,8 @@ class EpisodeDataset(Dataset):
         outside = [path for path in self.files if path not in row]
         if outside:
             raise ValueError(f"{outside[0]} is not among cache_files; pass every episode of the dataset there")
-        cached_lengths = lengths if cache_files is None else np.array(
-            [episode.length for episode in map(read_info, cached)], dtype=np.int64)
+        known = dict(zip(self.files, self.episodes, strict=True))  # read above: not opened again
+        cached_lengths = np.array([(known.get(path) or read_info(path)).length for path in cached], dtype=np.int64)
         cached_starts = np.concatenate([[0], np.cumsum(cached_lengths)[:-1]])
         # Where each episode of this dataset sits in the cache: its goal row and first frame.
         self._goal_rows = np.array([row[path] for path in self.files], dtype=np.int64)
