@@ -101,6 +101,15 @@ def test_combining_refuses_other_settings_shared_tasks_and_a_study_folder(groups
     assert len(error.splitlines()) == 1 and "differ in their tasks alone" in error and not (tmp_path / "x").exists()
 
 
+def test_study_report_rebuilds_a_combined_folder_from_the_folders_it_names(groups, tmp_path):
+    written = write_combined_report(groups, tmp_path / "combined")
+    before = {path.name: path.read_bytes() for path in (written.json, written.markdown)}
+    written.json.write_text(written.json.read_text().replace('"policies"', '"stale"', 1))
+    written.markdown.unlink()
+    assert main(["study", "report", str(tmp_path / "combined")]) == 0
+    assert {path.name: path.read_bytes() for path in (written.json, written.markdown)} == before
+
+
 COMBINED = REPO / "docs" / "results" / "study_cpu_combined"
 
 

@@ -95,6 +95,33 @@ def test_pooling_refuses_runs_that_differ_in_more_than_the_seed(runs, tmp_path, 
     assert len(error.splitlines()) == 1 and "differ in [train] seed" in error and not (tmp_path / "x").exists()
 
 
+def test_study_report_rebuilds_a_pooled_folder_from_the_folders_it_names(runs, tmp_path, monkeypatch, capsys):
+    # Pooled by relative paths from tmp_path, rebuilt from another working directory: the folders
+    # are found from a folder above the report, and the report records them as before.
+    monkeypatch.chdir(tmp_path)
+    written = write_pooled_report([Path("seed0"), Path("seed1")], Path("reports") / "pooled")
+    out = tmp_path / "reports" / "pooled"
+    before = {name: (out / name).read_bytes() for name in ("report.json", "report.md")}
+    (out / "report.md").unlink()
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    assert main(["study", "report", str(out)]) == 0
+    assert {name: (out / name).read_bytes() for name in before} == before
+    assert json.loads(before["report.json"])["folders"] == ["seed0", "seed1"] and (out / written.plot.name).is_file()
+    capsys.readouterr()
+
+    # A named folder that moved: one line naming it and the fix, nothing rewritten.
+    (tmp_path / "seed1").rename(tmp_path / "moved")
+    assert main(["study", "report", str(out)]) == 2
+    error = capsys.readouterr().err.strip()
+    assert len(error.splitlines()) == 1 and "built from seed1" in error and "foam study pool" in error
+    assert {name: (out / name).read_bytes() for name in before} == before
+    # A folder with neither a study file nor a derived report is still no study folder.
+    assert main(["study", "report", str(elsewhere)]) == 2
+    assert "is not a study folder" in capsys.readouterr().err
+
+
 REPO = SMOKE.parents[1]
 POOLED = sorted(path.parent for path in (REPO / "docs" / "results").glob("*/report.json")
                 if "seeds" in json.loads(path.read_text()))

@@ -466,8 +466,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", help="a study folder")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_study_status)
-    p = study.add_parser("report", help="rebuild report.md/json/png from the study folder alone")
-    p.add_argument("dir", help="a study folder (study.toml and results/<policy>/results.json)")
+    p = study.add_parser("report", help="rebuild report.md/json/png from the study folder alone, or a pooled or "
+                                        "combined report from the study folders it names")
+    p.add_argument("dir", help="a study folder (study.toml and results/<policy>/results.json), or the --out "
+                               "of `foam study pool` or `foam study combine`")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_study_report)
     p = study.add_parser("pool", help="pool runs of one study that differ in [train] seed: medians over the "
