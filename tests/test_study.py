@@ -590,10 +590,12 @@ def test_markers_and_transfer_study_is_cpu_goal_on_the_40_remaining_block_tasks(
     seed1 = load_study(REPO / "studies" / "cpu_markers_transfer_budget_seed1.toml")
     assert seed1.train == dataclasses.replace(budget.train, seed=1)
     assert (seed1.data, seed1.eval, seed1.policies) == (budget.data, budget.eval, budget.policies)
-    # Its 1,000-step continuation (the seed-1 run resumes into it): only the step count differs.
-    later = load_study(REPO / "studies" / "cpu_markers_transfer_budget_seed1_13k.toml")
-    assert later.train == dataclasses.replace(seed1.train, steps=13000)
-    assert (later.data, later.eval, later.policies) == (seed1.data, seed1.eval, seed1.policies)
+    # Each seed's 1,000-step continuation (that seed's 12,000-step run resumes into it): only the
+    # step count differs, so the two pool as seeds 0 and 1 of one study.
+    for name, parent in (("cpu_markers_transfer_budget_13k", budget), ("cpu_markers_transfer_budget_seed1_13k", seed1)):
+        later = load_study(REPO / "studies" / f"{name}.toml")
+        assert later.train == dataclasses.replace(parent.train, steps=13000)
+        assert (later.data, later.eval, later.policies) == (parent.data, parent.eval, parent.policies)
 
 
 def test_foresight_study_varies_only_the_foresight_weight_of_the_budget_study():
