@@ -120,7 +120,12 @@ def test_the_committed_whole_benchmark_table_is_what_its_three_studies_combine_t
     counts = {category: entry["tasks"] for category, entry in report["policies"]["foam"]["categories"].items()}
     assert counts == {"dual_arm": 12, "block": 40, "cabinet": 14, "locker": 8, "others": 8, "unseen": 4}
     assert report["not_evaluated"] == []
-    written = write_combined_report([REPO / folder for folder in sources], tmp_path / "again")
     committed = json.loads((COMBINED / "report.json").read_text())
-    assert {k: v for k, v in json.loads(written.json.read_text()).items() if k != "sources"} == \
-        {k: v for k, v in committed.items() if k != "sources"}
+    assert combine_report([REPO / folder for folder in sources], sources) == committed
+    # Each row's three trainings, one per group study, as each study's own report has them.
+    trainings = committed["training_by_source"]["foam"]
+    assert [t["folder"] for t in trainings] == sources and {t["steps"] for t in trainings} == {6000}
+    for training in trainings:
+        own = json.loads((REPO / training["folder"] / "report.json").read_text())["policies"]["foam"]["training"]
+        assert {k: v for k, v in training.items() if k != "folder"} == own
+    assert "| foam | `docs/results/study_cpu_objects` | 6000 × 16 |" in (COMBINED / "report.md").read_text()

@@ -130,7 +130,7 @@ POOLED = sorted(path.parent for path in (REPO / "docs" / "results").glob("*/repo
 @pytest.mark.parametrize("folder", POOLED, ids=[path.name for path in POOLED])
 def test_a_committed_pooled_report_is_what_its_folders_pool_to(folder):
     committed = json.loads((folder / "report.json").read_text())
-    assert pool_report([REPO / path for path in committed["folders"]]) | {"folders": committed["folders"]} == committed
+    assert pool_report([REPO / path for path in committed["folders"]], committed["folders"]) == committed
 
 
 def test_committed_pooled_reports_are_found():

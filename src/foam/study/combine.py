@@ -14,8 +14,9 @@ trained on all 82 seen tasks; the report says so at its top. A policy enters onl
 folder has evaluated it (a row over some groups' tasks would not compare with the others);
 the rest are listed as not evaluated, naming the folders that lack them.
 
-Reads only what ``foam study report`` reads (study.toml, results/<policy>/results.json), so the
-committed small files are enough; writes OUT/report.json, report.md and report.png.
+Reads only what ``foam study report`` reads (study.toml, results/<policy>/results.json and
+training.json), so the committed small files are enough; writes OUT/report.json, report.md and
+report.png.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from foam.report import _plain, results_from_tasks
 from foam.study.config import PolicySpec, Study
 from foam.study.folder import study_in
 from foam.study.report import RESULTS_DIR, RESULTS_FILE, STUDY_FILE, Report, load_results, plot_policies, \
-    derived_report_folder, policy_entry, report_markdown, report_object, write_report_files
+    derived_report_folder, policy_entry, report_markdown, report_object, reported_training, write_report_files
 
 __all__ = ["combine_report", "write_combined_report"]
 
@@ -81,9 +82,11 @@ def _merged(name: str, parts: Sequence[tuple[Path, Mapping[str, Any]]]) -> dict[
                                       "combined_from": [str(folder) for folder, _ in parts]})
 
 
-def combine_report(dirs: Sequence[str | Path]) -> dict[str, Any]:
-    """The combined report object of the study folders ``dirs`` (see the module docstring)."""
+def combine_report(dirs: Sequence[str | Path], labels: Sequence[str] | None = None) -> dict[str, Any]:
+    """The combined report object of the study folders ``dirs`` (see the module docstring),
+    which it names as ``labels`` (default: as given)."""
     dirs = [Path(d) for d in dirs]
+    labels = [str(d) for d in dirs] if labels is None else list(labels)
     studies = _studies(dirs)
     specs = _policies(studies)
     first = studies[0]
@@ -93,15 +96,21 @@ def combine_report(dirs: Sequence[str | Path]) -> dict[str, Any]:
         eval=dataclasses.replace(first.eval, tasks=tuple(t for s in studies for t in s.eval.tasks or s.data.tasks)))
 
     found = {spec.name: [(folder, load_results(folder, spec.name)) for folder in dirs] for spec in specs}
-    lacking = {name: [str(folder) for folder, results in parts if results is None] for name, parts in found.items()}
+    lacking = {name: [label for label, (_, results) in zip(labels, parts, strict=True) if results is None]
+               for name, parts in found.items()}
     results = {name: None if lacking[name] else _merged(name, parts) for name, parts in found.items()}
     policies = {spec.name: policy_entry(spec, results[spec.name]) | {"training": None} for spec in specs}
     report = report_object(combined, policies, results)
     report["sources"] = [
-        {"folder": str(folder), "study": study.name, "tasks": list(study.eval.tasks or study.data.tasks),
+        {"folder": labels[index], "study": study.name, "tasks": list(study.eval.tasks or study.data.tasks),
          "evaluated": [name for name, parts in found.items() if parts[index][1] is not None]}
-        for index, (folder, study) in enumerate(zip(dirs, studies, strict=True))]
+        for index, study in enumerate(studies)]
     report["not_evaluated_in"] = {name: folders for name, folders in lacking.items() if folders}
+    # Each row has one training per folder: their summaries, as each folder's own report shows them.
+    trainings = {spec.name: [(label, reported_training(folder, spec.name))
+                             for folder, label in zip(dirs, labels, strict=True)] for spec in specs}
+    report["training_by_source"] = {name: [{"folder": label, **summary} for label, summary in runs if summary]
+                                    for name, runs in trainings.items()}
     return _plain(report)
 
 

@@ -116,8 +116,7 @@ def build_report(out: str | Path, study: Study, timings: Mapping[str, Any] | Non
     policies: dict[str, Any] = {}
     for spec in study.policies:
         entry = policy_entry(spec, results[spec.name])
-        training = out / RESULTS_DIR / spec.name / TRAINING_FILE
-        entry["training"] = _training_summary(_read_json(training)) if training.is_file() else None
+        entry["training"] = reported_training(out, spec.name)
         selection = out / RESULTS_DIR / spec.name / SELECTION_FILE
         if selection.is_file():
             chosen = _read_json(selection)
@@ -172,9 +171,13 @@ def report_object(study: Study, policies: Mapping[str, Any], results: Mapping[st
     }
 
 
-def _training_summary(training: Mapping[str, Any]) -> dict[str, Any]:
-    keep = ("steps", "batch_size", "final", "val", "last_tenth_change")
-    return {key: training.get(key) for key in keep}
+def reported_training(out: Path, name: str) -> dict[str, Any] | None:
+    """What the report shows of policy ``name``'s training in study folder ``out``; None untrained."""
+    path = out / RESULTS_DIR / name / TRAINING_FILE
+    if not path.is_file():
+        return None
+    training = _read_json(path)
+    return {key: training.get(key) for key in ("steps", "batch_size", "final", "val", "last_tenth_change")}
 
 
 # --- rendering --------------------------------------------------------------------------------
@@ -288,18 +291,24 @@ def report_markdown(report: Mapping[str, Any]) -> str:
             lines.append(f"| {name} | {chosen['trials']} per task of {len(chosen['tasks'] or ())} tasks, "
                          f"seed {chosen['seed']} | {steps} | {chosen['chosen']} |")
 
-    trained = {name: e["training"] for name, e in report["policies"].items() if e["training"]}
+    # A combined report's rows each have one training per source folder.
+    trained = report.get("training_by_source") or {
+        name: [e["training"]] for name, e in report["policies"].items() if e["training"]}
+    trained = {name: runs for name, runs in trained.items() if runs}
     if trained:
+        by_folder = "training_by_source" in report
         lines += ["", "## Training", "",
                   "Loss change over the last tenth of the logged steps (against the tenth before): "
                   "near 0 means the curve has flattened.", "",
-                  "| policy | steps × batch | final loss | last val loss | change over the last tenth |",
-                  "|---|---|---|---|---|"]
-        for name, t in trained.items():
-            final, val, change = t["final"] or {}, t["val"] or {}, t.get("last_tenth_change")
-            cells = [f"{t['steps']} × {t['batch_size']}", _number(final.get("loss")),
-                     _number(val.get("val_loss")), "—" if change is None else f"{100 * change:+.1f}%"]
-            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+                  "| policy | " + "folder | " * by_folder + "steps × batch | final loss | last val loss | "
+                  "change over the last tenth |", "|---|" + "---|" * by_folder + "---|---|---|---|"]
+        for name, runs in trained.items():
+            for t in runs:
+                final, val, change = t["final"] or {}, t["val"] or {}, t.get("last_tenth_change")
+                cells = ([f"`{t['folder']}`"] if by_folder else []) + [
+                    f"{t['steps']} × {t['batch_size']}", _number(final.get("loss")), _number(val.get("val_loss")),
+                    "—" if change is None else f"{100 * change:+.1f}%"]
+                lines.append(f"| {name} | " + " | ".join(cells) + " |")
 
     timings = report.get("timings") or {}
     if timings:

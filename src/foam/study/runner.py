@@ -408,17 +408,14 @@ def _rebuild_derived(out: Path) -> Report | None:
     from foam.study.report import plot_policies, report_markdown, write_report_files
     from foam.study.seeds import PooledReport, plot_pooled, pool_report, pooled_markdown
 
-    earlier = read_json(out / REPORT_JSON, "rebuild it with the `foam study pool` or `foam study combine` that wrote it")
+    earlier = read_json(out / REPORT_JSON, "rebuild it with the `foam study pool` or `combine` that wrote it")
     if isinstance(earlier, dict) and "seeds" in earlier and "folders" in earlier:
         recorded = [str(folder) for folder in earlier["folders"]]
-        report = pool_report(_source_folders(out, recorded, "pool"))
-        report["folders"] = recorded
+        report = pool_report(_source_folders(out, recorded, "pool"), recorded)
         return PooledReport(report, *write_report_files(out, report, pooled_markdown(report), plot_pooled))
     if isinstance(earlier, dict) and "sources" in earlier:
         recorded = [str(source["folder"]) for source in earlier["sources"]]
-        report = combine_report(_source_folders(out, recorded, "combine"))
-        for source, folder in zip(report["sources"], recorded, strict=True):
-            source["folder"] = folder
+        report = combine_report(_source_folders(out, recorded, "combine"), recorded)
         return Report(report, *write_report_files(out, report, report_markdown(report), plot_policies))
     return None
 
@@ -432,5 +429,5 @@ def _source_folders(out: Path, recorded: Sequence[str], command: str) -> list[Pa
             return [base / folder for folder in recorded]
     nowhere = [folder for folder in recorded if not any((base / folder / STUDY_FILE).is_file() for base in bases)]
     missing = (nowhere or recorded)[0]
-    raise StudyError(f"{out / REPORT_JSON} was built from {missing}, which is no study folder from here or "
-                     f"above {out}; run `foam study {command} FOLDER... --out {out}` with the folders where they are now")
+    raise StudyError(f"{out / REPORT_JSON} was built from {missing}, which is no study folder from here or above "
+                     f"{out}; run `foam study {command} FOLDER... --out {out}` with the folders where they are now")

@@ -71,8 +71,9 @@ def _column(results: Mapping[str, Any], column: str) -> float | None:
     return None if summary is None else summary["success_rate"]
 
 
-def pool_report(dirs: Sequence[str | Path]) -> dict[str, Any]:
-    """The pooled report object of the study folders ``dirs`` (see the module docstring)."""
+def pool_report(dirs: Sequence[str | Path], labels: Sequence[str] | None = None) -> dict[str, Any]:
+    """The pooled report object of the study folders ``dirs`` (see the module docstring), which
+    it names as ``labels`` (default: as given)."""
     dirs = [Path(d) for d in dirs]
     studies = _studies(dirs)
     names: list[str] = []
@@ -127,7 +128,8 @@ def pool_report(dirs: Sequence[str | Path]) -> dict[str, Any]:
                        "pooled": together, "verdict": _verdict(together), "per_run": per_run})
 
     # Plain JSON types, so that the object and its report.json read the same.
-    return _plain({"folders": [str(d) for d in dirs], "seeds": [s.train.seed for s in studies],
+    folders = [str(d) for d in dirs] if labels is None else list(labels)
+    return _plain({"folders": folders, "seeds": [s.train.seed for s in studies],
                    "study": studies[0].to_dict(), "policies": policies,
                    "test": TEST_NAME, "alpha": ALPHA, "claims": claims})
 
