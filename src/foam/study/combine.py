@@ -114,9 +114,10 @@ def combine_report(dirs: Sequence[str | Path], labels: Sequence[str] | None = No
     return _plain(report)
 
 
-def write_combined_report(dirs: Sequence[str | Path], out: str | Path) -> Report:
-    """Combine the study folders ``dirs`` and write report.json/md/png into ``out`` (not one of them)."""
+def write_combined_report(dirs: Sequence[str | Path], out: str | Path, labels: Sequence[str] | None = None) -> Report:
+    """Combine the study folders ``dirs`` (named as ``labels``) and write report.json/md/png into
+    ``out`` (not one of them)."""
     out = derived_report_folder(out, "combined")
-    report = combine_report(dirs)
+    report = combine_report(dirs, labels)
     out.mkdir(parents=True, exist_ok=True)
     return Report(report, *write_report_files(out, report, report_markdown(report), plot_policies))

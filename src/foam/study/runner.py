@@ -404,19 +404,16 @@ def _rebuild_derived(out: Path) -> Report | None:
     """Rebuild the pooled (``foam study pool``) or combined (``foam study combine``) report in
     ``out`` from the study folders it names, keeping the names as recorded; None when its
     report.json is neither."""
-    from foam.study.combine import combine_report
-    from foam.study.report import plot_policies, report_markdown, write_report_files
-    from foam.study.seeds import PooledReport, plot_pooled, pool_report, pooled_markdown
+    from foam.study.combine import write_combined_report
+    from foam.study.seeds import write_pooled_report
 
     earlier = read_json(out / REPORT_JSON, "rebuild it with the `foam study pool` or `combine` that wrote it")
     if isinstance(earlier, dict) and "seeds" in earlier and "folders" in earlier:
         recorded = [str(folder) for folder in earlier["folders"]]
-        report = pool_report(_source_folders(out, recorded, "pool"), recorded)
-        return PooledReport(report, *write_report_files(out, report, pooled_markdown(report), plot_pooled))
+        return write_pooled_report(_source_folders(out, recorded, "pool"), out, recorded)
     if isinstance(earlier, dict) and "sources" in earlier:
         recorded = [str(source["folder"]) for source in earlier["sources"]]
-        report = combine_report(_source_folders(out, recorded, "combine"), recorded)
-        return Report(report, *write_report_files(out, report, report_markdown(report), plot_policies))
+        return write_combined_report(_source_folders(out, recorded, "combine"), out, recorded)
     return None
 
 

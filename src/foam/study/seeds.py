@@ -213,9 +213,11 @@ def plot_pooled(report: Mapping[str, Any], path: Path) -> Path | None:
                      f"{report['study']['name']}: median over training runs, dots = each run", len(policies), path)
 
 
-def write_pooled_report(dirs: Sequence[str | Path], out: str | Path) -> PooledReport:
-    """Pool the study folders ``dirs`` and write report.json/md/png into ``out`` (not one of them)."""
+def write_pooled_report(dirs: Sequence[str | Path], out: str | Path,
+                        labels: Sequence[str] | None = None) -> PooledReport:
+    """Pool the study folders ``dirs`` (named as ``labels``) and write report.json/md/png into
+    ``out`` (not one of them)."""
     out = derived_report_folder(out, "pooled")
-    report = pool_report(dirs)
+    report = pool_report(dirs, labels)
     out.mkdir(parents=True, exist_ok=True)
     return PooledReport(report, *write_report_files(out, report, pooled_markdown(report), plot_pooled))
