@@ -21,6 +21,7 @@ from foam import cli
 from foam.data.episode import frame_cache_files
 from foam.policy import language
 from foam.study import StudyError, format_status, load_study, rebuild_report, run_study, study_status
+from foam.study import config as foam_study_config
 from foam.study.paired import mcnemar_exact, paired_counts, pooled
 
 torch.set_num_threads(1)
@@ -156,6 +157,26 @@ def test_wall_times_name_each_machine_when_the_stages_ran_on_several():
     # The median step shows a slower session on the same CPU model, which the wall times alone hide.
     stepped = {**one, "train_step_s": {"foam": 0.334}}
     assert _timings_text(stepped).endswith("eval foam 0.5 min. Median training step: foam 0.33 s. Machine: A.")
+
+
+def test_the_study_trains_with_its_learning_rate_schedule(smoke, tmp_path):
+    from foam.train_config import SCHEDULES
+
+    assert SCHEDULES == foam_study_config.SCHEDULES  # the study's light copy of the trainer's
+    study = tmp_path / "cosine.toml"
+    study.write_text(SMOKE.read_text().replace("steps = 4\n", 'steps = 4\nschedule = "cosine"\nwarmup_steps = 2\n', 1))
+    assert (load_study(study).train.schedule, load_study(study).train.warmup_steps) == ("cosine", 2)
+    out = tmp_path / "out"
+    out.mkdir()
+    shutil.copytree(smoke / "data", out / "data")
+    run_study(study, out, policies=["foam"])
+    rates = [json.loads(line)["lr"] for line in (out / "runs" / "foam" / "train_log.jsonl").read_text().splitlines()]
+    constant = [json.loads(line)["lr"] for line in (smoke / "runs" / "foam" / "train_log.jsonl").read_text().splitlines()]
+    # Each record holds the rate the next step uses: the warm-up reaches the peak (the smoke
+    # study's constant rate) at step 2, then the cosine halves it by step 3 and ends at 0 (a
+    # warm-up of 1 step would log 7.5e-5 at step 2).
+    peak = constant[0]
+    assert constant == [peak] * 4 and rates == pytest.approx([peak, peak, peak / 2, 0.0])
 
 
 def test_study_keeps_only_the_last_checkpoint_and_no_partial_files(smoke):
@@ -387,6 +408,7 @@ def test_pairs_are_matched_by_seed_and_pooled_over_tasks():
 BAD_STUDIES = [
     ("steps = 4", "steps = 0", "train.steps = 0 is invalid; set it to an integer >= 1"),
     ("steps = 4", "stepz = 4", "train.stepz is not a known key; did you mean steps?"),
+    ("steps = 4", 'steps = 4\nschedule = "cosinus"', "train.schedule = 'cosinus' is invalid; choose one of constant, cosine"),
     ("d_model = 32", "d_modle = 32", "train.set.d_modle is not a PolicyConfig field; did you mean d_model?"),
     ('"features.image_size" = [32, 40]', '"features.image_size" = [16, 40]', "gives an invalid policy config"),
     ('tasks = ["open_top_drawer"]', 'tasks = ["open_top_drawr"]', "data.tasks names an unknown task"),

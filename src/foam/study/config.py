@@ -10,6 +10,7 @@ Layout (``studies/smoke.toml`` is the smallest complete example)::
               seed, max_attempts
     [train]   preset, steps, batch_size (the budget every policy gets), seed, log_every,
               save_every, eval_every, val_fraction, num_workers, keep_last, mixed_precision,
+              schedule ("constant" or "cosine" decay to 0 at steps), warmup_steps,
               set = {KEY = VALUE} (``foam train --set`` overrides for every policy)
     [eval]    tasks (default: the data's), trials, goal, goal_source, seed, query_every,
               max_steps, render_size, agg_range, agg_lambda, videos
@@ -45,6 +46,9 @@ EXTENDS = "extends"  # [study] extends = "PARENT.toml"
 MIXED_PRECISIONS = ("no", "bf16")
 # Settings that change no result: a rerun may change them without starting over.
 RUN_CONTROL = frozenset({"workers", "num_workers", "videos"})
+# foam.train_config.SCHEDULES, repeated so that reading a study does not import torch (a test
+# asserts they agree).
+SCHEDULES = ("constant", "cosine")
 
 
 @dataclass(frozen=True)
@@ -74,6 +78,8 @@ class TrainSpec:
     num_workers: int = 1
     keep_last: int = 1
     mixed_precision: str = "no"
+    schedule: str = "constant"
+    warmup_steps: int = 0
     overrides: dict[str, Any] = field(default_factory=dict)
 
 
@@ -343,6 +349,7 @@ def parse_study(path: str | Path, document: Mapping[str, Any]) -> Study:
         eval_every=t.integer("eval_every", 1000), val_fraction=t.number("val_fraction", 0.1, 0.0, 1.0),
         num_workers=t.integer("num_workers", 1), keep_last=t.integer("keep_last", 1, minimum=1),
         mixed_precision=t.choice("mixed_precision", "no", MIXED_PRECISIONS),
+        schedule=t.choice("schedule", "constant", SCHEDULES), warmup_steps=t.integer("warmup_steps", 0, minimum=0),
         overrides=_overrides(t, "set"))
 
     e = sections["eval"]

@@ -141,7 +141,7 @@ def _train_stage(study: Study, name: str, out: Path, timings: Timings, run: Stud
             save_every=budget.save_every, eval_every=budget.eval_every, seed=budget.seed,
             val_fraction=budget.val_fraction, num_workers=budget.num_workers,
             mixed_precision=budget.mixed_precision, resume=step is not None, keep_last=budget.keep_last,
-            policy_overrides=spec.overrides)
+            schedule=budget.schedule, warmup_steps=budget.warmup_steps, policy_overrides=spec.overrides)
         with timings.stage("train", name):
             train(config, instruction_table=instruction_table)
         timings.note_step_time(name, run_dir)
