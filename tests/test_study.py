@@ -170,8 +170,8 @@ def test_the_study_trains_with_its_learning_rate_schedule(smoke, tmp_path):
     out.mkdir()
     shutil.copytree(smoke / "data", out / "data")
     run_study(study, out, policies=["foam"])
-    rates = [json.loads(line)["lr"] for line in (out / "runs" / "foam" / "train_log.jsonl").read_text().splitlines()]
-    constant = [json.loads(line)["lr"] for line in (smoke / "runs" / "foam" / "train_log.jsonl").read_text().splitlines()]
+    logs = ((folder / "runs" / "foam" / "train_log.jsonl").read_text() for folder in (out, smoke))
+    rates, constant = ([json.loads(line)["lr"] for line in log.splitlines()] for log in logs)
     # Each record holds the rate the next step uses: the warm-up reaches the peak (the smoke
     # study's constant rate) at step 2, then the cosine halves it by step 3 and ends at 0 (a
     # warm-up of 1 step would log 7.5e-5 at step 2).
@@ -408,7 +408,8 @@ def test_pairs_are_matched_by_seed_and_pooled_over_tasks():
 BAD_STUDIES = [
     ("steps = 4", "steps = 0", "train.steps = 0 is invalid; set it to an integer >= 1"),
     ("steps = 4", "stepz = 4", "train.stepz is not a known key; did you mean steps?"),
-    ("steps = 4", 'steps = 4\nschedule = "cosinus"', "train.schedule = 'cosinus' is invalid; choose one of constant, cosine"),
+    ("steps = 4", 'steps = 4\nschedule = "cosinus"',
+     "train.schedule = 'cosinus' is invalid; choose one of constant, cosine"),
     ("d_model = 32", "d_modle = 32", "train.set.d_modle is not a PolicyConfig field; did you mean d_model?"),
     ('"features.image_size" = [32, 40]', '"features.image_size" = [16, 40]', "gives an invalid policy config"),
     ('tasks = ["open_top_drawer"]', 'tasks = ["open_top_drawr"]', "data.tasks names an unknown task"),
