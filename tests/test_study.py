@@ -613,6 +613,10 @@ def test_markers_and_transfer_study_is_cpu_goal_on_the_40_remaining_block_tasks(
     seed1 = load_study(REPO / "studies" / "cpu_markers_transfer_budget_seed1.toml")
     assert seed1.train == dataclasses.replace(budget.train, seed=1)
     assert (seed1.data, seed1.eval, seed1.policies) == (budget.data, budget.eval, budget.policies)
+    # Its cosine variant: the learning-rate schedule and the kept checkpoints differ, nothing else.
+    cosine = load_study(REPO / "studies" / "cpu_markers_transfer_budget_cosine.toml")
+    assert cosine.train == dataclasses.replace(budget.train, schedule="cosine", keep_last=3)
+    assert (cosine.data, cosine.eval, cosine.policies) == (budget.data, budget.eval, budget.policies)
     # Each seed's 1,000-step continuation (that seed's 12,000-step run resumes into it): only the
     # step count differs, so the two pool as seeds 0 and 1 of one study.
     for name, parent in (("cpu_markers_transfer_budget_13k", budget), ("cpu_markers_transfer_budget_seed1_13k", seed1)):
