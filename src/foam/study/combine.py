@@ -107,10 +107,10 @@ def combine_report(dirs: Sequence[str | Path], labels: Sequence[str] | None = No
         for index, study in enumerate(studies)]
     report["not_evaluated_in"] = {name: folders for name, folders in lacking.items() if folders}
     # Each row has one training per folder: their summaries, as each folder's own report shows them.
-    trainings = {spec.name: [(label, reported_training(folder, spec.name))
-                             for folder, label in zip(dirs, labels, strict=True)] for spec in specs}
-    report["training_by_source"] = {name: [{"folder": label, **summary} for label, summary in runs if summary]
-                                    for name, runs in trainings.items()}
+    report["training_by_source"] = {
+        spec.name: [{"folder": label, **summary} for folder, label in zip(dirs, labels, strict=True)
+                    if (summary := reported_training(folder, spec.name))]
+        for spec in specs}
     return _plain(report)
 
 

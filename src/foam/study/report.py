@@ -292,11 +292,11 @@ def report_markdown(report: Mapping[str, Any]) -> str:
                          f"seed {chosen['seed']} | {steps} | {chosen['chosen']} |")
 
     # A combined report's rows each have one training per source folder.
-    trained = report.get("training_by_source") or {
+    by_folder = "training_by_source" in report
+    trained = report["training_by_source"] if by_folder else {
         name: [e["training"]] for name, e in report["policies"].items() if e["training"]}
     trained = {name: runs for name, runs in trained.items() if runs}
     if trained:
-        by_folder = "training_by_source" in report
         lines += ["", "## Training", "",
                   "Loss change over the last tenth of the logged steps (against the tenth before): "
                   "near 0 means the curve has flattened.", "",

@@ -408,10 +408,12 @@ def _rebuild_derived(out: Path) -> Report | None:
     from foam.study.seeds import write_pooled_report
 
     earlier = read_json(out / REPORT_JSON, "rebuild it with the `foam study pool` or `combine` that wrote it")
-    if isinstance(earlier, dict) and "seeds" in earlier and "folders" in earlier:
+    if not isinstance(earlier, dict):
+        return None
+    if "seeds" in earlier and "folders" in earlier:
         recorded = [str(folder) for folder in earlier["folders"]]
         return write_pooled_report(_source_folders(out, recorded, "pool"), out, recorded)
-    if isinstance(earlier, dict) and "sources" in earlier:
+    if "sources" in earlier:
         recorded = [str(source["folder"]) for source in earlier["sources"]]
         return write_combined_report(_source_folders(out, recorded, "combine"), out, recorded)
     return None
