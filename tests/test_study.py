@@ -256,8 +256,10 @@ def test_report_rebuilds_from_the_small_committed_files_alone(smoke, tmp_path):
     shutil.rmtree(copy / "results" / "mt_act")
     report = rebuild_report(copy).report
     assert report["not_evaluated"] == ["mt_act"] and report["paired"]["baselines"] == {}
-    waiting = {s["stage"]: s["state"] for s in study_status(copy)["stages"]}
+    partly = study_status(copy)
+    waiting = {s["stage"]: s["state"] for s in partly["stages"]}
     assert waiting["train foam"] == "done" and waiting["train mt_act"] == waiting["eval mt_act"] == "waiting"
+    assert partly["state"] == "results only"  # still no run here: the results came from elsewhere
 
 
 def test_evaluate_with_every_rollout_done_runs_none_and_writes_the_same_results(smoke, tmp_path):
@@ -617,6 +619,11 @@ def test_markers_and_transfer_study_is_cpu_goal_on_the_40_remaining_block_tasks(
     cosine = load_study(REPO / "studies" / "cpu_markers_transfer_budget_cosine.toml")
     assert cosine.train == dataclasses.replace(budget.train, schedule="cosine", keep_last=3)
     assert (cosine.data, cosine.eval, cosine.policies) == (budget.data, budget.eval, budget.policies)
+    # Its second seed is the seed-1 study with the same two changes, so the two cosine runs pool.
+    cosine1 = load_study(REPO / "studies" / "cpu_markers_transfer_budget_seed1_cosine.toml")
+    assert cosine1.train == dataclasses.replace(seed1.train, schedule="cosine", keep_last=3)
+    assert cosine1.train == dataclasses.replace(cosine.train, seed=1)
+    assert (cosine1.data, cosine1.eval, cosine1.policies) == (budget.data, budget.eval, budget.policies)
     # Each seed's 1,000-step continuation (that seed's 12,000-step run resumes into it): only the
     # step count differs, so the two pool as seeds 0 and 1 of one study.
     for name, parent in (("cpu_markers_transfer_budget_13k", budget), ("cpu_markers_transfer_budget_seed1_13k", seed1)):

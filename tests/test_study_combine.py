@@ -12,6 +12,7 @@ from foam.errors import InputFileError
 from foam.report import build_results
 from foam.study.combine import combine_report, write_combined_report
 from foam.study.paired import mcnemar_exact
+from foam.study.status import study_status
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "studies" / "smoke.toml"
@@ -106,8 +107,11 @@ def test_study_report_rebuilds_a_combined_folder_from_the_folders_it_names(group
     before = {path.name: path.read_bytes() for path in (written.json, written.markdown)}
     written.json.write_text(written.json.read_text().replace('"policies"', '"stale"', 1))
     written.markdown.unlink()
+    stale = study_status(tmp_path / "combined")
+    assert (stale["derived"], stale["state"], len(stale["sources"])) == ("combine", "stale", len(groups))
     assert main(["study", "report", str(tmp_path / "combined")]) == 0
     assert {path.name: path.read_bytes() for path in (written.json, written.markdown)} == before
+    assert study_status(tmp_path / "combined")["state"] == "up to date"
 
 
 COMBINED = REPO / "docs" / "results" / "study_cpu_combined"

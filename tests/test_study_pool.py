@@ -122,6 +122,35 @@ def test_study_report_rebuilds_a_pooled_folder_from_the_folders_it_names(runs, t
     assert "is not a study folder" in capsys.readouterr().err
 
 
+def test_status_of_a_pooled_folder_tells_whether_its_report_is_up_to_date(runs, tmp_path, capsys):
+    from foam.study import format_status, study_status
+
+    out = tmp_path / "pooled"
+    write_pooled_report(runs[:2], out)
+    status = study_status(out)
+    assert (status["derived"], status["state"], status["problem"]) == ("pool", "up to date", None)
+    assert [(s["folder"], s["evaluated"]) for s in status["sources"]] == [
+        (str(runs[0]), ["foam", "mt_act"]), (str(runs[1]), ["foam", "mt_act"])]
+    assert main(["study", "status", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert printed.startswith(f"pooled report in {out} (`foam study pool` of 2 study folders): up to date")
+    assert printed.count("results only, 2/2 policies evaluated") == 2
+    # A source evaluated again since: the report no longer holds what its folders give.
+    (runs[1] / "results" / "foam" / "results.json").unlink()
+    (runs[1] / "results").rename(tmp_path / "old_results")
+    _run(tmp_path / "again", 1, {"foam": {"pick_red_block": 9, "pick_purple_block": 0},
+                                 "mt_act": {"pick_red_block": 5, "pick_purple_block": 3}})
+    (tmp_path / "again" / "results").rename(runs[1] / "results")
+    stale = study_status(out)
+    assert stale["state"] == "stale" and f"foam study report {out}" in stale["problem"]
+    assert main(["study", "report", str(out)]) == 0 and study_status(out)["state"] == "up to date"
+    # A source that moved: said, not raised, with the fix.
+    runs[1].rename(tmp_path / "moved")
+    missing = study_status(out)
+    assert missing["state"] == "sources missing" and f"built from {runs[1]}" in missing["problem"]
+    assert "not found" in format_status(missing) and "foam study pool FOLDER..." in format_status(missing)
+
+
 REPO = SMOKE.parents[1]
 POOLED = sorted(path.parent for path in (REPO / "docs" / "results").glob("*/report.json")
                 if "seeds" in json.loads(path.read_text()))

@@ -462,8 +462,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--drop-cache", action="store_true",
                    help="once every policy is trained, delete training's frame cache (as large as the data)")
     p.set_defaults(func=cmd_study_run)
-    p = study.add_parser("status", help="what is done, what runs, and an ETA")
-    p.add_argument("dir", help="a study folder")
+    p = study.add_parser("status", help="what is done, what runs, and an ETA; of a pooled or combined folder, "
+                                        "whether its report is up to date with the folders it names")
+    p.add_argument("dir", help="a study folder, or a `foam study pool` / `combine` folder")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_study_status)
     p = study.add_parser("report", help="rebuild report.md/json/png from the study folder alone, or a pooled or "

@@ -47,8 +47,8 @@ from foam.study.folder import (
     trained_step,
     write_json,
 )
-from foam.study.report import REPORT_JSON, RESULTS_DIR, RESULTS_FILE, SELECTION_FILE, STUDY_FILE, TIMINGS_FILE, \
-    TRAINING_FILE, Report, write_report
+from foam.study.report import RESULTS_DIR, RESULTS_FILE, SELECTION_FILE, TIMINGS_FILE, TRAINING_FILE, Report, \
+    write_report
 
 __all__ = ["StudyRun", "choose_checkpoint", "rebuild_report", "run_study"]
 
@@ -388,45 +388,14 @@ def run_study(study_path: str | Path, out: str | Path, policies: Sequence[str] |
 def rebuild_report(out: str | Path) -> Report:
     """Rebuild report.json/md/png from the study folder alone (its study.toml and results), or a
     pooled or combined report from the study folders its report.json names."""
+    from foam.study.derived import rebuild_derived
+
     out = Path(out)
-    if not (out / STUDY_FILE).is_file() and (out / REPORT_JSON).is_file():
-        derived = _rebuild_derived(out)
-        if derived is not None:
-            return derived
+    derived = rebuild_derived(out)
+    if derived is not None:
+        return derived
     study = study_in(out)
     timings = {}
     if (out / TIMINGS_FILE).is_file():
         timings = read_json(out / TIMINGS_FILE, "delete it (it only holds wall times) and rebuild")
     return write_report(out, study, timings)
-
-
-def _rebuild_derived(out: Path) -> Report | None:
-    """Rebuild the pooled (``foam study pool``) or combined (``foam study combine``) report in
-    ``out`` from the study folders it names, keeping the names as recorded; None when its
-    report.json is neither."""
-    from foam.study.combine import write_combined_report
-    from foam.study.seeds import write_pooled_report
-
-    earlier = read_json(out / REPORT_JSON, "rebuild it with the `foam study pool` or `combine` that wrote it")
-    if not isinstance(earlier, dict):
-        return None
-    if "seeds" in earlier and "folders" in earlier:
-        recorded = [str(folder) for folder in earlier["folders"]]
-        return write_pooled_report(_source_folders(out, recorded, "pool"), out, recorded)
-    if "sources" in earlier:
-        recorded = [str(source["folder"]) for source in earlier["sources"]]
-        return write_combined_report(_source_folders(out, recorded, "combine"), out, recorded)
-    return None
-
-
-def _source_folders(out: Path, recorded: Sequence[str], command: str) -> list[Path]:
-    """The recorded study folders, found from the working directory or from a folder above
-    ``out`` (a report built at the repository root records paths relative to it)."""
-    bases = [Path(), *out.resolve().parents]
-    for base in bases:
-        if all((base / folder / STUDY_FILE).is_file() for folder in recorded):
-            return [base / folder for folder in recorded]
-    nowhere = [folder for folder in recorded if not any((base / folder / STUDY_FILE).is_file() for base in bases)]
-    missing = (nowhere or recorded)[0]
-    raise StudyError(f"{out / REPORT_JSON} was built from {missing}, which is no study folder from here or above "
-                     f"{out}; run `foam study {command} FOLDER... --out {out}` with the folders where they are now")

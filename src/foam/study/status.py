@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from foam.data.episode import CACHE_DIRNAME, frame_cache_files
+from foam.study.derived import derived_report, derived_status, format_derived_status
 from foam.study.report import RESULTS_DIR, RESULTS_FILE, SELECTION_FILE, TIMINGS_FILE, TRAINING_FILE
 from foam.study.folder import (
     DATA_DIR,
@@ -72,6 +73,9 @@ def study_status(out: str | Path) -> dict[str, Any]:
     from foam.sim.registry import select_tasks
 
     out = Path(out)
+    derived = derived_report(out)
+    if derived is not None:
+        return derived_status(derived)
     study = study_in(out)
     running = lock_held(out)
     state = run_state(out)
@@ -164,8 +168,8 @@ def study_status(out: str | Path) -> dict[str, Any]:
             entry["state"] = ("running" if entry["stage"] == current else
                               "interrupted" if entry["done"] else "waiting")
     left = [s for s in stages if s["state"] not in ("done", "not in this run")]
-    if overall == "not started" and not left:
-        overall = "results only"  # a folder of committed results (docs/results/study_*)
+    if overall == "not started" and any(s["state"] == "done" for s in stages if s["stage"].startswith("eval ")):
+        overall = "results only"  # no run started here: a folder of committed results (docs/results/study_*)
     known = [s["eta_s"] for s in left if s["eta_s"] is not None]
     report = out / "report.json"
     return {
@@ -192,6 +196,8 @@ def _gb(size: int) -> str:
 
 def format_status(status: Mapping[str, Any]) -> str:
     """The lines ``foam study status`` prints."""
+    if "derived" in status:
+        return format_derived_status(status)
     head = f"study {status['study']} in {status['dir']}: {status['state']}"
     if status["pid"]:
         head += f" (pid {status['pid']}, {status['stage']})"
