@@ -78,8 +78,7 @@ def _merged(name: str, parts: Sequence[tuple[Path, Mapping[str, Any]]]) -> dict[
             tasks[task], where[task] = entry, folder
     steps = {results["config"].get("step") for _, results in parts}
     return results_from_tasks(tasks, {"policy": parts[0][1]["config"].get("policy"),
-                                      "step": steps.pop() if len(steps) == 1 else None,  # None: they differ
-                                      "combined_from": [str(folder) for folder, _ in parts]})
+                                      "step": steps.pop() if len(steps) == 1 else None})  # None: they differ
 
 
 def combine_report(dirs: Sequence[str | Path], labels: Sequence[str] | None = None) -> dict[str, Any]:
