@@ -144,6 +144,12 @@ def test_status_of_a_pooled_folder_tells_whether_its_report_is_up_to_date(runs, 
     stale = study_status(out)
     assert stale["state"] == "stale" and f"foam study report {out}" in stale["problem"]
     assert main(["study", "report", str(out)]) == 0 and study_status(out)["state"] == "up to date"
+    # A source whose study now differs in more than the seed: the folders no longer pool.
+    text = (runs[1] / "study.toml").read_text()
+    (runs[1] / "study.toml").write_text(text.replace("steps = 4\n", "steps = 8\n", 1))
+    broken = study_status(out)
+    assert broken["state"] == "cannot rebuild" and "train.steps = 8 where the first has 4" in broken["problem"]
+    (runs[1] / "study.toml").write_text(text)
     # A source that moved: said, not raised, with the fix.
     runs[1].rename(tmp_path / "moved")
     missing = study_status(out)

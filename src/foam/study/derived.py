@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from foam.errors import InputFileError
 from foam.study.folder import StudyError, read_json
 from foam.study.report import REPORT_JSON, STUDY_FILE, Report
 
@@ -88,10 +89,14 @@ def derived_status(derived: DerivedReport) -> dict[str, Any]:
         return {"dir": str(out), "derived": derived.command, "state": "sources missing", "problem": str(error),
                 "sources": [{"folder": f, "state": None} for f in derived.recorded], "report": str(out / REPORT_JSON)}
     stored = read_json(out / REPORT_JSON, f"rebuild it with `foam study report {out}`")
-    current = derived.build() == stored
-    return {"dir": str(out), "derived": derived.command, "state": "up to date" if current else "stale",
-            "problem": None if current else
-            f"report.json differs from what its folders give now; rebuild it with `foam study report {out}`",
+    try:
+        current, problem = derived.build() == stored, None
+    except (InputFileError, StudyError) as error:  # the folders no longer pool or combine
+        current, problem = None, f"{error}; `foam study report {out}` cannot rebuild it until that is fixed"
+    if current is False:
+        problem = f"report.json differs from what its folders give now; rebuild it with `foam study report {out}`"
+    return {"dir": str(out), "derived": derived.command,
+            "state": {True: "up to date", False: "stale", None: "cannot rebuild"}[current], "problem": problem,
             "sources": [_source_state(recorded, path, study_status(path))
                         for recorded, path in zip(derived.recorded, sources)],
             "report": str(out / REPORT_JSON)}
