@@ -5,7 +5,7 @@ date with them. Such a folder has no study.toml; its report.json names its sourc
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -19,11 +19,12 @@ __all__ = ["DerivedReport", "derived_report", "derived_status", "format_derived_
 @dataclass(frozen=True)
 class DerivedReport:
     """A pooled or combined report folder: ``command`` ("pool" or "combine") built it from the
-    study folders ``recorded`` (as its report.json names them)."""
+    study folders ``recorded`` (as its report.json, ``stored``, names them)."""
 
     out: Path
     command: str
     recorded: tuple[str, ...]
+    stored: dict[str, Any] = field(repr=False, compare=False)
 
     def sources(self) -> list[Path]:
         """The recorded study folders, found from the working directory or from a folder above
@@ -64,9 +65,9 @@ def derived_report(out: str | Path) -> DerivedReport | None:
     if not isinstance(earlier, dict):
         return None
     if "seeds" in earlier and "folders" in earlier:
-        return DerivedReport(out, "pool", tuple(str(folder) for folder in earlier["folders"]))
+        return DerivedReport(out, "pool", tuple(str(folder) for folder in earlier["folders"]), earlier)
     if "sources" in earlier:
-        return DerivedReport(out, "combine", tuple(str(source["folder"]) for source in earlier["sources"]))
+        return DerivedReport(out, "combine", tuple(str(source["folder"]) for source in earlier["sources"]), earlier)
     return None
 
 
@@ -88,9 +89,8 @@ def derived_status(derived: DerivedReport) -> dict[str, Any]:
     except StudyError as error:
         return {"dir": str(out), "derived": derived.command, "state": "sources missing", "problem": str(error),
                 "sources": [{"folder": f, "state": None} for f in derived.recorded], "report": str(out / REPORT_JSON)}
-    stored = read_json(out / REPORT_JSON, f"rebuild it with `foam study report {out}`")
     try:
-        current, problem = derived.build() == stored, None
+        current, problem = derived.build() == derived.stored, None
     except (InputFileError, StudyError) as error:  # the folders no longer pool or combine
         current, problem = None, f"{error}; `foam study report {out}` cannot rebuild it until that is fixed"
     if current is False:
