@@ -179,6 +179,31 @@ def test_the_study_trains_with_its_learning_rate_schedule(smoke, tmp_path):
     assert constant == [peak] * 4 and rates == pytest.approx([peak, peak, peak / 2, 0.0])
 
 
+def test_the_study_trains_with_its_split_seed(smoke, tmp_path, monkeypatch):
+    import foam.train
+
+    study = tmp_path / "split.toml"
+    study.write_text(SMOKE.read_text().replace("steps = 4\n", "steps = 4\nseed = 1\nsplit_seed = 0\n", 1))
+    assert (load_study(study).train.seed, load_study(study).train.split_seed) == (1, 0)
+    assert load_study(SMOKE).train.split_seed is None
+    out = tmp_path / "out"
+    out.mkdir()
+    shutil.copytree(smoke / "data", out / "data")
+    configs = []
+
+    class Stop(Exception):
+        pass
+
+    def stop(config, **_):
+        configs.append(config)
+        raise Stop
+
+    monkeypatch.setattr(foam.train, "train", stop)
+    with pytest.raises(Stop):
+        run_study(study, out, policies=["foam"])
+    assert (configs[0].seed, configs[0].split_seed) == (1, 0)
+
+
 def test_study_keeps_only_the_last_checkpoint_and_no_partial_files(smoke):
     for policy in POLICIES:
         folder = smoke / "runs" / policy / "checkpoints"
@@ -409,6 +434,7 @@ def test_pairs_are_matched_by_seed_and_pooled_over_tasks():
 
 BAD_STUDIES = [
     ("steps = 4", "steps = 0", "train.steps = 0 is invalid; set it to an integer >= 1"),
+    ("steps = 4", "steps = 4\nsplit_seed = -1", "train.split_seed = -1 is invalid; set it to an integer >= 0"),
     ("steps = 4", "stepz = 4", "train.stepz is not a known key; did you mean steps?"),
     ("steps = 4", 'steps = 4\nschedule = "cosinus"',
      "train.schedule = 'cosinus' is invalid; choose one of constant, cosine"),

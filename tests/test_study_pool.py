@@ -17,10 +17,12 @@ SMOKE = Path(__file__).resolve().parents[1] / "studies" / "smoke.toml"
 CATEGORIES = {"pick_red_block": "block", "pick_purple_block": "unseen"}
 
 
-def _run(folder: Path, seed: int, successes: dict[str, dict[str, int]], steps: int = 4) -> Path:
+def _run(folder: Path, seed: int, successes: dict[str, dict[str, int]], steps: int = 4,
+         split_seed: int | None = None) -> Path:
     """A study folder trained with ``seed``: successes[policy][task] of 10 trials succeed (the first ones)."""
     folder.mkdir()
-    text = SMOKE.read_text().replace("steps = 4\n", f"steps = {steps}\nseed = {seed}\n", 1)
+    split = "" if split_seed is None else f"split_seed = {split_seed}\n"
+    text = SMOKE.read_text().replace("steps = 4\n", f"steps = {steps}\nseed = {seed}\n{split}", 1)
     (folder / "study.toml").write_text(text)
     for policy, tasks in successes.items():
         episodes = [{"task": task, "seed": i, "success": i < count} for task, count in tasks.items() for i in range(10)]
@@ -43,7 +45,7 @@ def runs(tmp_path):
 
 def test_medians_over_runs_and_claims_pooled_over_every_runs_pairs(runs, tmp_path):
     report = pool_report(runs)
-    assert report["seeds"] == [0, 1, 2]
+    assert report["seeds"] == report["split_seeds"] == [0, 1, 2]
     foam, mt_act = report["policies"]["foam"], report["policies"]["mt_act"]
     assert foam["runs"] == [0, 1, 2] and mt_act["runs"] == [0, 1]
     block = foam["columns"]["block"]
@@ -72,6 +74,16 @@ def test_medians_over_runs_and_claims_pooled_over_every_runs_pairs(runs, tmp_pat
     assert "| foam vs mt_act | seen | 2 | 30.0% | 6–0 |" in markdown
     assert "seed 0: 50.0%, 5–0, p = 0.0625; seed 1: 10.0%, 1–0, p = 1 |" in markdown
     assert written.plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert f"- `{runs[1]}`: training seed 1, train/val split of seed 1" in markdown
+
+
+def test_runs_that_fix_the_split_pool_and_the_report_names_their_split(runs, tmp_path):
+    # Seed 1 trained on seed 0's train/val split: it differs from runs[0] only in the training.
+    same_split = _run(tmp_path / "seed1_split0", 1, {"foam": {"pick_red_block": 7}}, split_seed=0)
+    report = pool_report([runs[0], same_split])
+    assert (report["seeds"], report["split_seeds"]) == ([0, 1], [0, 0])
+    markdown = write_pooled_report([runs[0], same_split], tmp_path / "pooled").markdown.read_text()
+    assert f"- `{same_split}`: training seed 1, train/val split of seed 0" in markdown
 
 
 def test_pooling_refuses_runs_that_differ_in_more_than_the_seed(runs, tmp_path, capsys):

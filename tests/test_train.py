@@ -179,11 +179,12 @@ def test_every_seed_and_split_trains_from_one_frame_cache(data_dir, tmp_path):
     data = tmp_path / "data"
     shutil.copytree(data_dir, data, ignore=shutil.ignore_patterns(".foam_cache"))
     splits = []
-    for seed in (0, 1):
-        out = tmp_path / f"seed{seed}"
-        run(data, out, steps=2, save_every=2, eval_every=2, seed=seed)
+    for seed, split_seed in ((0, None), (1, None), (1, 0)):
+        out = tmp_path / f"seed{seed}_split{split_seed}"
+        run(data, out, steps=2, save_every=2, eval_every=2, seed=seed, split_seed=split_seed)
         splits.append(json.loads((out / "checkpoints" / "last" / "training_state" / "state.json").read_text())["split"])
     assert splits[0] != splits[1]  # another seed, another split: it used to resize every frame again
+    assert splits[2] == splits[0]  # split_seed 0: seed 1's run trains on seed 0's episodes
     assert len(list((data / ".foam_cache").glob("frames-*.npy"))) == 1
 
 
@@ -259,6 +260,7 @@ def test_refuses_to_overwrite_a_run_without_resume(foam_run, data_dir, tmp_path)
     [
         ({"policy": "mt_act", "policy_overrides": tiny_overrides("mt_act")}, "policy='foam'"),
         ({"batch_size": 2}, "batch_size=4"),
+        ({"split_seed": 3}, "split_seed=None"),
         ({"policy_overrides": {**tiny_overrides("foam"), "d_model": 64, "token_dim": 64}},
          "policy_overrides"),
     ],
@@ -360,6 +362,7 @@ def test_plot_covers_every_loss_term(foam_run, tmp_path):
         ({"mixed_precision": "fp16"}, "mixed_precision"),
         ({"val_fraction": 1.0}, "val_fraction"),
         ({"lr": 0.0}, "lr"),
+        ({"split_seed": 1.5}, "split_seed"),
         ({"policy_overrides": {"widht": 3}}, "widht"),
         ({"policy_overrides": {"features": {"size": 3}}}, "features"),
         ({"step_in_backward": True, "gradient_accumulation_steps": 2}, "step_in_backward"),

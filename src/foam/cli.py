@@ -191,7 +191,8 @@ def cmd_train(args: argparse.Namespace) -> None:
                          backbone_lr=args.backbone_lr, schedule=args.schedule, warmup_steps=args.warmup_steps,
                          grad_clip_norm=args.grad_clip_norm, step_in_backward=args.step_in_backward,
                          log_every=args.log_every, save_every=args.save_every,
-                         eval_every=args.eval_every, seed=args.seed, val_fraction=args.val_fraction,
+                         eval_every=args.eval_every, seed=args.seed, split_seed=args.split_seed,
+                         val_fraction=args.val_fraction,
                          num_workers=args.num_workers, mixed_precision=args.mixed_precision, resume=args.resume,
                          wandb=args.wandb, cpu=args.cpu, keep_last=args.keep_last,
                          goal_source=args.goal_source,
@@ -387,6 +388,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-every", type=int, default=500, help="steps between validation losses (0: last step only)")
     p.add_argument("--val-fraction", type=float, default=0.1, help="share of each task's episodes held out")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--split-seed", type=int, default=None,
+                   help="seed of the train/val split alone (default: --seed), to vary the training "
+                        "seed on the same episodes")
     p.add_argument("--num-workers", type=int, default=1, help="DataLoader worker processes")
     p.add_argument("--mixed-precision", default="no", choices=["no", "bf16"])
     p.add_argument("--resume", action="store_true", help="continue OUT from checkpoints/last, exactly")

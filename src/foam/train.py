@@ -260,7 +260,8 @@ class _Run:
         if trained_size[0] > recorded_size[0] or trained_size[1] > recorded_size[1]:
             logger.warning("episodes are %dx%d but the policy trains at %dx%d: frames are "
                            "upsampled", *recorded_size, *trained_size)
-        train_files, val_files = split_episodes(files, config.val_fraction, config.seed)
+        train_files, val_files = split_episodes(
+            files, config.val_fraction, config.seed if config.split_seed is None else config.split_seed)
         self.split = {"train": [p.name for p in train_files], "val": [p.name for p in val_files]}
 
         if self.resume_from is not None:

@@ -75,7 +75,10 @@ class TrainConfig:
         save_every: steps between checkpoints; the last step is always saved.
         eval_every: steps between validation losses (0 = only at the last step).
         val_batches: validation batches per evaluation, spread evenly over the val split.
-        seed: seeds the model initialisation, the data order, the split and dropout/CVAE noise.
+        seed: seeds the model initialisation, the data order, dropout/CVAE noise and (unless
+            ``split_seed`` is given) the train/val split.
+        split_seed: seeds the train/val split alone (None = ``seed``): runs with other ``seed``
+            but one ``split_seed`` train on the same episodes, so their spread is the training's.
         val_fraction: share of each task's episodes held out for validation.
         num_workers: DataLoader worker processes (0 = load in the training process).
         mixed_precision: "no" (fp32) or "bf16" autocast.
@@ -109,6 +112,7 @@ class TrainConfig:
     eval_every: int = 500
     val_batches: int = 8
     seed: int = 0
+    split_seed: int | None = None
     val_fraction: float = 0.1
     num_workers: int = 1
     mixed_precision: str = "no"
@@ -141,6 +145,8 @@ class TrainConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or value < minimum:
                 raise ValueError(f"{name}={value!r} is invalid: need an integer >= {minimum}")
+        if self.split_seed is not None and not isinstance(self.split_seed, int):
+            raise ValueError(f"split_seed={self.split_seed!r} is invalid: need an integer (or None)")
         if self.keep_last is not None and (not isinstance(self.keep_last, int) or self.keep_last < 1):
             raise ValueError(f"keep_last={self.keep_last!r} is invalid: need an integer >= 1 (or None)")
         for name in ("lr", "backbone_lr", "grad_clip_norm"):

@@ -8,8 +8,8 @@ Layout (``studies/smoke.toml`` is the smallest complete example)::
               the parent's whole)
     [data]    tasks (selectors as ``foam record``), episodes per task, size [H, W], cameras,
               seed, max_attempts
-    [train]   preset, steps, batch_size (the budget every policy gets), seed, log_every,
-              save_every, eval_every, val_fraction, num_workers, keep_last, mixed_precision,
+    [train]   preset, steps, batch_size (the budget every policy gets), seed, split_seed
+              (the train/val split's alone; default: seed), log_every, save_every, eval_every, val_fraction, num_workers, keep_last, mixed_precision,
               schedule ("constant" or "cosine" decay to 0 at steps), warmup_steps,
               set = {KEY = VALUE} (``foam train --set`` overrides for every policy)
     [eval]    tasks (default: the data's), trials, goal, goal_source, seed, query_every,
@@ -71,6 +71,7 @@ class TrainSpec:
     steps: int
     batch_size: int
     seed: int = 0
+    split_seed: int | None = None  # None: seed
     log_every: int = 10
     save_every: int = 1000
     eval_every: int = 1000
@@ -345,6 +346,7 @@ def parse_study(path: str | Path, document: Mapping[str, Any]) -> Study:
     train = TrainSpec(
         preset=t.choice("preset", "cpu", PRESETS), steps=t.integer("steps", minimum=1),
         batch_size=t.integer("batch_size", minimum=1), seed=t.integer("seed", 0),
+        split_seed=t.integer("split_seed", None),
         log_every=t.integer("log_every", 10, minimum=1), save_every=t.integer("save_every", 1000, minimum=1),
         eval_every=t.integer("eval_every", 1000), val_fraction=t.number("val_fraction", 0.1, 0.0, 1.0),
         num_workers=t.integer("num_workers", 1), keep_last=t.integer("keep_last", 1, minimum=1),

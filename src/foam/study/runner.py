@@ -139,6 +139,7 @@ def _train_stage(study: Study, name: str, out: Path, timings: Timings, run: Stud
             policy=spec.policy, data=str(out / DATA_DIR), out=str(run_dir), preset=spec.preset,
             steps=budget.steps, batch_size=budget.batch_size, log_every=budget.log_every,
             save_every=budget.save_every, eval_every=budget.eval_every, seed=budget.seed,
+            split_seed=budget.split_seed,
             val_fraction=budget.val_fraction, num_workers=budget.num_workers,
             mixed_precision=budget.mixed_precision, resume=step is not None, keep_last=budget.keep_last,
             schedule=budget.schedule, warmup_steps=budget.warmup_steps, policy_overrides=spec.overrides)

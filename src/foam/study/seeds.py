@@ -3,7 +3,9 @@
 A study trains each policy once, and one run cannot rank policies whose own runs spread more
 than the gaps between them (FoAM's runs of one recipe spread 53-98% on the block tasks,
 docs/results.md). The study folders pooled here hold runs of the same study that differ only in
-``[train] seed``: the same data, budget, recipe and evaluation initial states. The pooled report
+``[train] seed``: the same data, budget, recipe and evaluation initial states. A run's seed also
+draws which episodes it holds out for validation, unless ``[train] split_seed`` fixes that split
+(runs that set it differently pool too; the report names each run's split). The pooled report
 gives each policy's median, minimum and maximum over its runs, and answers each claim twice:
 per run (does it hold in every run?) and pooled, an exact McNemar test over the pairs of every
 run (policy A's run with seed s against policy B's run with seed s, on the same initial
@@ -32,7 +34,9 @@ from foam.study.report import _GROUPS, ALPHA, CLAIMS, STUDY_FILE, Report, _compa
 
 __all__ = ["PooledReport", "pool_report", "write_pooled_report"]
 
-_POOL_FIX = "pool only folders of one study that differ in [train] seed (e.g. studies/cpu_goal_seed1.toml)"
+_POOL_FIX = ("pool only folders of one study that differ in [train] seed or split_seed "
+             "(e.g. studies/cpu_goal_seed1.toml)")
+_SEEDS = frozenset({"train.seed", "train.split_seed"})
 _COLUMNS = (*SEEN_CATEGORIES, "seen", "unseen")
 
 
@@ -54,7 +58,7 @@ def _studies(dirs: Sequence[Path]) -> list[Study]:
     studies = [study_in(d) for d in dirs]
     seeds: dict[int, Path] = {}
     for folder, study in zip(dirs, studies, strict=True):
-        changed = study.changed(studies[0], ignore=frozenset({"train.seed"}))
+        changed = study.changed(studies[0], ignore=_SEEDS)
         if changed:
             key, mine, theirs = changed[0]
             raise InputFileError(folder / STUDY_FILE, f"has {key} = {mine!r} where the first has {theirs!r} "
@@ -130,16 +134,23 @@ def pool_report(dirs: Sequence[str | Path], labels: Sequence[str] | None = None)
     # Plain JSON types, so that the object and its report.json read the same.
     folders = [str(d) for d in dirs] if labels is None else list(labels)
     return _plain({"folders": folders, "seeds": [s.train.seed for s in studies],
+                   "split_seeds": [_split_seed(s) for s in studies],
                    "study": studies[0].to_dict(), "policies": policies,
                    "test": TEST_NAME, "alpha": ALPHA, "claims": claims})
+
+
+def _split_seed(study: Study) -> int:
+    return study.train.seed if study.train.split_seed is None else study.train.split_seed
 
 
 def pooled_markdown(report: Mapping[str, Any]) -> str:
     study = report["study"]
     lines = [f"# Study {study['name']}: {len(report['folders'])} training runs pooled", "",
-             "Runs of one study that differ only in the training seed (same data, budget and "
-             "evaluation initial states):", ""]
-    lines += [f"- `{folder}`: training seed {seed}" for folder, seed in zip(report["folders"], report["seeds"])]
+             "Runs of one study that differ only in the training seed (same recorded episodes, budget and "
+             "evaluation initial states). The train/val split is seeded too: runs with other split "
+             "seeds train on partly other episodes.", ""]
+    lines += [f"- `{folder}`: training seed {seed}, train/val split of seed {split}"
+              for folder, seed, split in zip(report["folders"], report["seeds"], report["split_seeds"], strict=True)]
     shown = [c for c in _COLUMNS if any(c in p["columns"] for p in report["policies"].values())]
     labels = {"seen": "seen avg"}
     lines += ["", "## Success by category over the runs", "",
