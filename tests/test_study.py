@@ -650,6 +650,10 @@ def test_markers_and_transfer_study_is_cpu_goal_on_the_40_remaining_block_tasks(
     assert cosine1.train == dataclasses.replace(seed1.train, schedule="cosine", keep_last=3)
     assert cosine1.train == dataclasses.replace(cosine.train, seed=1)
     assert (cosine1.data, cosine1.eval, cosine1.policies) == (budget.data, budget.eval, budget.policies)
+    # Seed 1 on seed 0's train/val split: only the split seed differs, so it pools with either.
+    split0 = load_study(REPO / "studies" / "cpu_markers_transfer_budget_seed1_split0_cosine.toml")
+    assert split0.train == dataclasses.replace(cosine1.train, split_seed=0)
+    assert (split0.data, split0.eval, split0.policies) == (budget.data, budget.eval, budget.policies)
     # Each seed's 1,000-step continuation (that seed's 12,000-step run resumes into it): only the
     # step count differs, so the two pool as seeds 0 and 1 of one study.
     for name, parent in (("cpu_markers_transfer_budget_13k", budget), ("cpu_markers_transfer_budget_seed1_13k", seed1)):
