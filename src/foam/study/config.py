@@ -9,7 +9,8 @@ Layout (``studies/smoke.toml`` is the smallest complete example)::
     [data]    tasks (selectors as ``foam record``), episodes per task, size [H, W], cameras,
               seed, max_attempts
     [train]   preset, steps, batch_size (the budget every policy gets), seed, split_seed
-              (the train/val split's alone; default: seed), log_every, save_every, eval_every, val_fraction, num_workers, keep_last, mixed_precision,
+              (the train/val split's alone; default: seed), log_every, save_every,
+              eval_every, val_fraction, num_workers, keep_last, mixed_precision,
               schedule ("constant" or "cosine" decay to 0 at steps), warmup_steps,
               set = {KEY = VALUE} (``foam train --set`` overrides for every policy)
     [eval]    tasks (default: the data's), trials, goal, goal_source, seed, query_every,
